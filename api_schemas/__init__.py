@@ -1,0 +1,1 @@
+"""The public contract of tgvo (pydantic models only)."""

@@ -1,0 +1,1 @@
+"""tgvo's science: geometry, sequences, data readers, synthetic world, networks, estimators, evaluation."""

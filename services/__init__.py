@@ -1,0 +1,1 @@
+"""tgvo's shell around the model: settings, job store, HTTP API, Celery worker, CLI."""
