@@ -8,11 +8,13 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
+from itertools import islice
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from model.camera import StereoCalibration
+from model.errors import InputError
 
 if TYPE_CHECKING:
     from model.trajectory import Trajectory
@@ -80,3 +82,61 @@ def to_rgb(image: np.ndarray) -> np.ndarray:
     if image.shape[2] == 4:
         return np.ascontiguousarray(image[:, :, :3])
     return image
+
+
+# ------------------------------------------------------------------------------------------- subsampling
+
+
+def check_subsampling(stride: int = 1, max_frames: int | None = None) -> None:
+    """Raise :class:`~model.errors.InputError` unless ``stride >= 1`` and ``max_frames`` is None or ``>= 1``."""
+    if isinstance(stride, bool) or not isinstance(stride, (int, np.integer)) or stride < 1:
+        raise InputError(f"stride must be an integer >= 1, got {stride!r}", code="bad_parameter")
+    if max_frames is not None and (isinstance(max_frames, bool) or not isinstance(max_frames, (int, np.integer))
+                                   or max_frames < 1):
+        raise InputError(f"max_frames must be an integer >= 1 or None, got {max_frames!r}", code="bad_parameter")
+
+
+def subsample_positions(length: int, stride: int = 1, max_frames: int | None = None) -> range:
+    """Positions ``0, stride, 2*stride, ...`` of a source of ``length`` frames, at most ``max_frames`` of them.
+
+    This is the one definition of stride/max_frames: keep every ``stride``-th frame of the source starting
+    with the first, then stop after ``max_frames`` kept frames. Readers with random access (KITTI, folders)
+    use it to avoid decoding skipped frames; :func:`subsample_sequence` applies it to any stream.
+    """
+    check_subsampling(stride, max_frames)
+    positions = range(0, max(int(length), 0), int(stride))
+    return positions if max_frames is None else positions[: int(max_frames)]
+
+
+def subsampled_length(length: int | None, stride: int = 1, max_frames: int | None = None) -> int | None:
+    """Number of frames :func:`subsample_positions` keeps from ``length`` (None when the length is unknown)."""
+    if length is None:
+        check_subsampling(stride, max_frames)
+        return None
+    return len(subsample_positions(length, stride, max_frames))
+
+
+def subsample_sequence(sequence: StereoSequence, stride: int = 1, max_frames: int | None = None) -> StereoSequence:
+    """A lazy view of ``sequence`` keeping every ``stride``-th frame, at most ``max_frames`` frames.
+
+    Frames keep their source ``index`` and timestamp. ``ground_truth`` is passed on whole (it is keyed by
+    source frame index, so evaluation selects the frames it needs). ``info`` gains ``stride`` and
+    ``max_frames``. Returns ``sequence`` itself when nothing is removed.
+    """
+    check_subsampling(stride, max_frames)
+    if stride == 1 and max_frames is None:
+        return sequence
+    source = sequence.open_frames
+
+    def open_frames() -> Iterator[StereoFrame]:
+        stop = None if max_frames is None else (int(max_frames) - 1) * int(stride) + 1  # never reads past the last kept
+        return islice(source(), 0, stop, int(stride))
+
+    return StereoSequence(
+        calibration=sequence.calibration,
+        open_frames=open_frames,
+        length=subsampled_length(sequence.length, stride, max_frames),
+        ground_truth=sequence.ground_truth,
+        name=sequence.name,
+        info={**sequence.info, "stride": int(stride), "max_frames": None if max_frames is None else int(max_frames)},
+    )
