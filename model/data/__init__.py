@@ -22,7 +22,7 @@ from typing import Any
 
 from model.camera import StereoCalibration
 from model.errors import InputError
-from model.sequence import StereoSequence, check_subsampling, subsample_sequence
+from model.sequence import StereoSequence, check_subsampling
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 
@@ -96,8 +96,7 @@ def _open_mcap(path: Path, *, calibration: StereoCalibration | None, stride: int
                mcap_options: dict[str, Any] | None) -> StereoSequence:
     from model.data.mcap_reader import open_mcap
 
-    sequence = open_mcap(path, calibration=calibration, stride=stride, **(mcap_options or {}))
-    return subsample_sequence(sequence, 1, max_frames)
+    return open_mcap(path, calibration=calibration, stride=stride, max_frames=max_frames, **(mcap_options or {}))
 
 
 def _open_folder(root: Path, *, sequence_id: str | None, calibration: StereoCalibration | None, stride: int,
