@@ -1,0 +1,124 @@
+"""Stationary-vehicle detection on rendered street images (real images, real KLT)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model.geometry import make_transform
+from model.stationary import (MotionEvidence, StationaryConfig, StationaryDetector, evidence_from_displacements,
+                              is_stationary, motion_evidence)
+from tests.stereo_scene import StreetRenderer, kitti_like_calibration
+
+
+@pytest.fixture(scope="module")
+def renderer() -> StreetRenderer:
+    return StreetRenderer(kitti_like_calibration(620, 188), seed=3)
+
+
+def _view(renderer: StreetRenderer, z_m: float = 0.0, x_m: float = 0.0, noise: float = 2.0, gain: float = 1.0,
+          offset: float = 0.0, seed: int = 0) -> np.ndarray:
+    """Gray uint8 view from (x, 0, z) looking down +z, with sensor noise (grey levels) and exposure change."""
+    img = renderer.render(make_transform(np.eye(3), [x_m, 0.0, z_m])) * gain + offset
+    img = img + np.random.default_rng(seed).normal(0.0, noise, img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def test_identical_images_are_stationary(renderer):
+    img = _view(renderer)
+    ev = motion_evidence(img, img.copy())
+    assert ev.identical and ev.median_displacement_px == 0.0
+    assert is_stationary(ev)
+
+
+def test_still_camera_with_sensor_noise_is_stationary(renderer):
+    ev = motion_evidence(_view(renderer, seed=1), _view(renderer, seed=2))
+    assert not ev.identical
+    assert ev.n_points >= StationaryConfig().min_points
+    assert ev.median_displacement_px < 0.05
+    assert is_stationary(ev)
+
+
+def test_global_exposure_change_is_not_motion(renderer):
+    ref = _view(renderer, seed=1)
+    for gain, offset in ((1.35, 0.0), (0.7, 10.0), (1.0, -25.0)):
+        ev = motion_evidence(ref, _view(renderer, gain=gain, offset=offset, seed=5))
+        assert is_stationary(ev), (gain, offset, ev)
+
+
+def test_walking_pace_is_motion(renderer):
+    """0.1 m forward (1 m/s at 10 Hz) and 0.05 m sideways both move the image far above the threshold."""
+    ref = _view(renderer, seed=1)
+    for z, x in ((0.1, 0.0), (0.0, 0.05)):
+        ev = motion_evidence(ref, _view(renderer, z_m=z, x_m=x, seed=2))
+        assert ev.median_displacement_px > 3 * StationaryConfig().max_median_displacement_px, (z, x, ev)
+        assert not is_stationary(ev)
+
+
+def test_a_moving_object_does_not_hide_a_stop(renderer):
+    """A block covering a fifth of the image moves by 6 px; the median still says stationary."""
+    ref = _view(renderer, seed=1)
+    cur = _view(renderer, seed=2)
+    h, w = ref.shape
+    patch = ref[40:140, 100:224].copy()
+    ref[40:140, 100:224] = patch
+    cur[40:140, 106:230] = patch
+    assert is_stationary(motion_evidence(ref, cur))
+
+
+def test_uniform_image_gives_no_evidence(renderer):
+    ev = motion_evidence(_view(renderer), np.zeros((188, 620), np.uint8))
+    assert ev.n_points < StationaryConfig().min_points
+    assert not is_stationary(ev)
+
+
+def test_rgb_and_gray_inputs_agree(renderer):
+    a, b = _view(renderer, seed=1), _view(renderer, z_m=0.3, seed=2)
+    ev_gray = motion_evidence(a, b)
+    ev_rgb = motion_evidence(np.repeat(a[:, :, None], 3, 2), np.repeat(b[:, :, None], 3, 2))
+    assert ev_rgb.median_displacement_px == pytest.approx(ev_gray.median_displacement_px, rel=1e-6)
+
+
+def test_detector_stream_stop_and_go(renderer):
+    det = StationaryDetector()
+    zs = [0.0, 0.5, 1.0, 1.0, 1.0, 1.0, 1.0, 1.5, 2.0]
+    results = [det.update(_view(renderer, z_m=z, seed=i)) for i, z in enumerate(zs)]
+    assert results == [False, False, False, True, True, True, True, False, False]
+    assert det.last_evidence is not None and det.last_evidence.median_displacement_px > 1.0
+
+
+def test_detector_catches_a_slow_creep(renderer):
+    """4 mm per frame is below the per-frame threshold, but the reference is kept, so it adds up and is seen."""
+    det = StationaryDetector()
+    results = [det.update(_view(renderer, z_m=0.004 * i, seed=i)) for i in range(40)]
+    assert results[0] is False
+    assert results[1] is True  # 4 mm: too little to tell from noise
+    first_moving = results.index(False, 1)
+    assert first_moving < 40
+    # after the motion was noticed the reference moved on: the next frame is judged against it
+    assert det.last_evidence.median_displacement_px >= StationaryConfig().max_median_displacement_px
+
+
+def test_detector_keeps_reference_across_black_frames(renderer):
+    det = StationaryDetector()
+    assert det.update(_view(renderer, seed=1)) is False
+    assert det.update(np.zeros((188, 620), np.uint8)) is False  # no evidence: not stationary
+    assert det.update(_view(renderer, seed=2)) is True  # compared with the first frame, not the black one
+
+
+def test_detector_duplicate_frame_is_stationary(renderer):
+    det = StationaryDetector()
+    a = _view(renderer, seed=1)
+    det.update(a)
+    assert det.update(a.copy()) is True
+    assert det.last_evidence.identical
+
+
+def test_evidence_from_displacements_rescales_to_working_width():
+    cfg = StationaryConfig(working_width=640)
+    ev = evidence_from_displacements(np.full(50, 0.2), image_width=1280, config=cfg)
+    assert ev.median_displacement_px == pytest.approx(0.1)
+    assert ev.n_points == 50
+    assert is_stationary(ev, cfg)
+    assert not is_stationary(evidence_from_displacements(np.full(10, 0.0), 1280, cfg), cfg)  # too few points
+    assert not is_stationary(MotionEvidence(float("inf"), 0, False))
