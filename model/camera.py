@@ -120,3 +120,15 @@ class StereoCalibration:
                              code="bad_calibration") from None
         except (TypeError, ValueError) as exc:
             raise InputError(f"calibration has a non-numeric field: {exc}", code="bad_calibration") from None
+
+
+def parse_image_size(text: str) -> tuple[int, int]:
+    """``"HxW"`` (height x width, pixels, e.g. ``"256x512"``) -> ``(H, W)``; every tgvo option uses this order."""
+    try:
+        height, width = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"image size must look like 256x512 (height x width), got {text!r}",
+                         code="bad_option") from None
+    if height < 16 or width < 16:
+        raise InputError(f"image size must be at least 16x16, got {text!r}", code="bad_option")
+    return height, width

@@ -1,0 +1,203 @@
+"""The learned estimator: F2FPE's pose path over a stereo sequence, integrated into a trajectory.
+
+:class:`LearnedEstimator` implements :class:`model.estimator.Estimator` (``name = "learned"``). Per the
+seed paper, inference runs only the pair pose network (F2FPE, or the Baseline variant a checkpoint was
+trained as): IFG -> Feature Encoder -> Pose Estimator on each consecutive pair of left images, resized to
+the network input size; DepthNet, the Final Flow Generator and TAPE are not built unless depth is asked for
+(``with_depth``). Pairs are batched; each predicted ``T_t_t1`` (frame t+1 -> frame t) is integrated by
+:meth:`Trajectory.from_relative`. When :mod:`model.stationary` judges the vehicle stationary, the step is
+held at the identity (``hold_stationary``, on by default), which the paper names as its failure case on
+KITTI 07.
+
+Loaded networks are cached per process, keyed by (checkpoint path, its mtime, device, parts), so a worker
+reuses a model across jobs and picks up a replaced checkpoint file.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import OrderedDict
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from model.checkpoint import load_framework
+from model.errors import InputError
+from model.estimator import CancelFn, EstimateResult, ProgressFn, check_cancel
+from model.geometry import pose_vector_to_matrix, rotation_angle
+from model.networks.depth_net import disparity_to_depth
+from model.networks.framework import VOFramework
+from model.sequence import StereoSequence
+from model.training.config import TrainConfig
+from model.training.data import resize_rgb
+from model.training.trainer import resolve_device
+from model.trajectory import Trajectory
+
+DepthSink = Callable[[int, np.ndarray], None]
+"""``sink(frame_index, depth)`` receives each left image's depth ``(H,W)`` float32 metres (network size)."""
+
+_CACHE_SIZE = 4
+_cache: OrderedDict[tuple, tuple[VOFramework, TrainConfig]] = OrderedDict()
+_cache_lock = threading.Lock()
+
+
+def load_cached(checkpoint_path: str | Path, device: torch.device,
+                parts: tuple[str, ...]) -> tuple[VOFramework, TrainConfig]:
+    """The framework parts of a checkpoint on ``device``, from the process-wide cache when it is current."""
+    path = Path(checkpoint_path).resolve()
+    if not path.is_file():
+        raise InputError(f"{checkpoint_path}: checkpoint file not found", code="not_found")
+    key = (str(path), path.stat().st_mtime_ns, str(device), parts)
+    with _cache_lock:
+        if key in _cache:
+            _cache.move_to_end(key)
+            return _cache[key]
+        net, config, _ = load_framework(path, parts, device)
+        net.requires_grad_(False)
+        _cache[key] = (net, config)
+        while len(_cache) > _CACHE_SIZE:
+            _cache.popitem(last=False)
+        return net, config
+
+
+def clear_cache() -> None:
+    """Forget every cached network (tests, or to free memory)."""
+    with _cache_lock:
+        _cache.clear()
+
+
+class LearnedEstimator:
+    """F2FPE-based stereo VO from a trained checkpoint.
+
+    Args:
+        checkpoint_path: a ``.ckpt`` written by the trainer (weights + config).
+        device: ``auto`` (CUDA when available), ``cpu``, ``cuda``...
+        batch_size: frame pairs per network call.
+        with_depth: also run DepthNet on every left image; per-frame diagnostics then carry the median depth
+            and ``depth_sink`` (if given) receives each depth map.
+        hold_stationary: hold the pose when :class:`model.stationary.StationaryDetector` says the camera
+            stands still.
+        depth_sink: see :data:`DepthSink`.
+    """
+
+    name = "learned"
+
+    def __init__(self, checkpoint_path: str | Path, device: str = "auto", batch_size: int = 8,
+                 with_depth: bool = False, hold_stationary: bool = True, depth_sink: DepthSink | None = None) -> None:
+        if batch_size < 1:
+            raise ValueError("batch_size must be >= 1")
+        self.checkpoint_path = Path(checkpoint_path)
+        self.device = resolve_device(device)
+        self.batch_size = batch_size
+        self.with_depth = with_depth
+        self.hold_stationary = hold_stationary
+        self.depth_sink = depth_sink
+
+    def _model(self) -> tuple[VOFramework, TrainConfig]:
+        parts = ("pose", "depth") if self.with_depth else ("pose",)
+        return load_cached(self.checkpoint_path, self.device, parts)
+
+    def estimate(self, sequence: StereoSequence, progress: ProgressFn | None = None,
+                 should_cancel: CancelFn | None = None) -> EstimateResult:
+        """Estimate ``T_world_cam`` of every frame (first at the identity); see the class docstring."""
+        check_cancel(should_cancel)
+        net, config = self._model()
+        h, w = config.model.height, config.model.width
+        calib = sequence.calibration.scaled_to(w, h)
+        K = torch.tensor(calib.K, dtype=torch.float32, device=self.device)
+        detector = None
+        if self.hold_stationary:
+            from model.stationary import StationaryDetector
+
+            detector = StationaryDetector()
+        total = sequence.length
+        indices: list[int] = []
+        stamps: list[float] = []
+        frames: list[dict[str, Any]] = []
+        steps: list[np.ndarray] = []
+        pending: list[tuple[torch.Tensor, torch.Tensor, bool]] = []  # (img_t, img_t1, stationary) of queued pairs
+        depth_queue: list[tuple[int, torch.Tensor]] = []
+        prev: torch.Tensor | None = None
+        started = time.perf_counter()
+        network_s = 0.0
+
+        def flush() -> None:
+            nonlocal network_s
+            if pending:
+                t0 = time.perf_counter()
+                poses = self._predict(net, pending, K)
+                dt = time.perf_counter() - t0
+                network_s += dt
+                for (_, _, stationary), vector in zip(pending, poses):
+                    T = np.eye(4) if stationary else pose_vector_to_matrix(vector)
+                    steps.append(T)
+                    frame = frames[len(steps)]
+                    frame.update(stationary=bool(stationary), time_ms=1000.0 * dt / len(pending),
+                                 translation_m=float(np.linalg.norm(T[:3, 3])),
+                                 rotation_deg=float(np.degrees(rotation_angle(T[:3, :3]))),
+                                 raw_pose=[float(v) for v in vector])
+                pending.clear()
+            if depth_queue:
+                self._depths(net, depth_queue, calib, frames, indices)
+                depth_queue.clear()
+            check_cancel(should_cancel)
+            if progress is not None:
+                progress(len(indices), total)
+
+        for frame in sequence:
+            left = resize_rgb(frame.left, w, h)
+            img = torch.from_numpy(np.ascontiguousarray(left)).permute(2, 0, 1).float().div_(255.0)
+            stationary = detector.update(frame.left) if detector is not None else False
+            indices.append(int(frame.index))
+            stamps.append(float(frame.timestamp_s))
+            frames.append({"index": int(frame.index), "stationary": False, "time_ms": 0.0})
+            if prev is not None:
+                pending.append((prev, img, stationary))
+            if self.with_depth:
+                depth_queue.append((len(indices) - 1, img))
+            prev = img
+            if len(pending) >= self.batch_size or len(depth_queue) >= self.batch_size:
+                flush()
+        flush()
+        if not indices:
+            raise InputError(f"sequence {sequence.name!r} has no frames", code="empty_sequence")
+        relative = np.stack(steps) if steps else np.empty((0, 4, 4))
+        trajectory = Trajectory.from_relative(relative, np.asarray(stamps), np.asarray(indices))
+        elapsed = time.perf_counter() - started
+        info = {
+            "name": self.name, "checkpoint": str(self.checkpoint_path), "device": str(self.device),
+            "preset": config.preset, "ablation": config.model.ablation, "ifg": config.model.ifg.kind,
+            "input_size": [h, w], "batch_size": self.batch_size, "pairs": len(steps),
+            "hold_stationary": self.hold_stationary,
+            "stationary_frames": int(sum(f["stationary"] for f in frames)),
+            "network_pairs_per_s": len(steps) / network_s if network_s > 0 else None,
+            "elapsed_s": elapsed,
+        }
+        return EstimateResult(trajectory=trajectory, frames=frames, info=info)
+
+    @torch.no_grad()
+    def _predict(self, net: VOFramework, pairs: list[tuple[torch.Tensor, torch.Tensor, bool]],
+                 K: torch.Tensor) -> np.ndarray:
+        """Pose vectors ``(P,6)`` of ``T_t_t1`` for queued pairs."""
+        img0 = torch.stack([p[0] for p in pairs]).to(self.device)
+        img1 = torch.stack([p[1] for p in pairs]).to(self.device)
+        with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.device.type == "cuda"):
+            out = net.pose_net(img0, img1, K.expand(len(pairs), 3, 3), need_flow=False)
+        return out.pose.float().cpu().numpy().astype(np.float64)
+
+    @torch.no_grad()
+    def _depths(self, net: VOFramework, queue: list[tuple[int, torch.Tensor]], calib, frames: list[dict],
+                indices: list[int]) -> None:
+        images = torch.stack([img for _, img in queue]).to(self.device)
+        disp = net.depth_net(images)[0][:, :1].float()
+        fx = torch.full((len(queue),), calib.fx, device=self.device)
+        baseline = torch.full((len(queue),), calib.baseline_m, device=self.device)
+        depth = disparity_to_depth(disp, fx, baseline, calib.width)[:, 0].cpu().numpy()
+        for (pos, _), d in zip(queue, depth):
+            frames[pos]["median_depth_m"] = float(np.median(d))
+            if self.depth_sink is not None:
+                self.depth_sink(indices[pos], d.astype(np.float32))

@@ -1,0 +1,59 @@
+"""The ``dis`` initial flow generator: OpenCV's DIS optical flow (Kroeger et al. 2016) behind the IFG interface.
+
+It has no weights and runs fast on a CPU, so the ``cpu`` preset can use it in place of PWC-Net. It is not
+differentiable: its output carries no gradient and it never learns (F2FPE's Final Flow Generator refines
+it). Its FLOPs are not counted by torch's FLOP counter, and our benchmark reports it as 0 GFLOP.
+
+Flow convention as :class:`model.networks.pwc_net.PWCNet`: ``F_{0->1}`` in input pixels.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+PRESETS = ("ultrafast", "fast", "medium")
+
+
+class DISFlow(nn.Module):
+    """Two RGB images ``(B,3,H,W)`` in [0,1] -> flow ``F_{0->1}`` ``(B,2,H,W)`` pixels (no gradient).
+
+    Args:
+        preset: OpenCV DIS preset, ``ultrafast``, ``fast`` or ``medium``.
+    """
+
+    def __init__(self, preset: str = "fast") -> None:
+        super().__init__()
+        if preset not in PRESETS:
+            raise ValueError(f"DIS preset must be one of {PRESETS}, got {preset!r}")
+        self.preset = preset
+        self._dis = None  # created on first use: the OpenCV object cannot be pickled or deep-copied
+
+    def _flow_engine(self):
+        if self._dis is None:
+            import cv2
+
+            code = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+                    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}[self.preset]
+            self._dis = cv2.DISOpticalFlow_create(code)
+        return self._dis
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_dis"] = None
+        return state
+
+    @staticmethod
+    def to_gray_u8(images: torch.Tensor) -> np.ndarray:
+        """RGB ``(B,3,H,W)`` float in [0,1] -> gray ``(B,H,W)`` uint8 (ITU-R 601 luma)."""
+        weights = torch.tensor([0.299, 0.587, 0.114], dtype=torch.float32, device=images.device)
+        gray = torch.einsum("bchw,c->bhw", images.detach().float(), weights)
+        return (gray.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
+
+    @torch.no_grad()
+    def forward(self, img0: torch.Tensor, img1: torch.Tensor) -> torch.Tensor:
+        engine = self._flow_engine()
+        g0, g1 = self.to_gray_u8(img0), self.to_gray_u8(img1)
+        flows = np.stack([engine.calc(a, b, None) for a, b in zip(g0, g1)])  # (B,H,W,2)
+        return torch.from_numpy(flows).permute(0, 3, 1, 2).to(device=img0.device, dtype=torch.float32)

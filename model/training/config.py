@@ -1,0 +1,255 @@
+"""Training and model configuration, and the two presets ``paper`` and ``cpu``.
+
+Every config is a pydantic model (JSON round trip via :meth:`TrainConfig.to_json` /
+:meth:`TrainConfig.from_json`); a checkpoint stores the whole :class:`TrainConfig` it was trained with, and
+the networks are rebuilt from its :class:`ModelConfig`.
+
+Ablation variants (the seed paper's Table 4), selected by ``ModelConfig.ablation`` and ``ModelConfig.tape``:
+
+=================  =====================================================================
+``baseline``       FE + PE on the stacked RGB pair (Zhan et al.'s Depth-VO-Feat style)
+``baseline+ffg``   the Baseline with a Final Flow Generator on its encoder
+``baseline+ifg``   IFG flow -> FE + PE (no FFG)
+``f2fpe``          the full F2FPE: IFG -> FE -> PE + FFG
+``tape = True``    adds TAPE and the pose-consistency loss ``l_pc`` (needs flow: not with ``baseline``)
+=================  =====================================================================
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from model.errors import InputError
+
+Ablation = Literal["baseline", "baseline+ffg", "baseline+ifg", "f2fpe"]
+PRESETS = ("paper", "cpu")
+
+
+class _Config(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class DepthNetConfig(_Config):
+    """DepthNet: ResNet encoder (18 or 50, base width) and decoder widths (finest first); output range of the
+    width-normalised disparity (see :mod:`model.networks.depth_net`)."""
+
+    encoder_depth: Literal[18, 50] = 50
+    encoder_width: int = 64
+    decoder_widths: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
+    min_disp: float = 0.001
+    max_disp: float = 0.3
+
+
+class IFGConfig(_Config):
+    """Initial flow generator: ``pwc`` (PWC-Net, learns unless ``trainable`` is False) or ``dis`` (OpenCV)."""
+
+    kind: Literal["pwc", "dis"] = "pwc"
+    trainable: bool = True
+    pwc_pyramid_widths: tuple[int, int, int, int, int, int] = (16, 32, 64, 96, 128, 196)
+    pwc_estimator_widths: tuple[int, ...] = (128, 128, 96, 64, 32)
+    pwc_context_widths: tuple[int, int, int, int, int, int] = (128, 128, 128, 96, 64, 32)
+    search_range: int = 4
+    dis_preset: Literal["ultrafast", "fast", "medium"] = "fast"
+
+
+class PoseNetConfig(_Config):
+    """Feature Encoder / Final Flow Generator / Pose Estimator sizes (F2FPE and Baseline).
+
+    ``flow_norm``: flows enter the encoder (and TAPE) divided by ``flow_norm * width`` pixels, so the same
+    apparent motion reads the same at any input size (2 % of the width -> 1).
+    """
+
+    encoder_widths: tuple[int, int, int, int, int, int, int] = (16, 32, 64, 128, 256, 256, 256)
+    ffg_widths: tuple[int, int, int, int, int, int, int] | None = None
+    pool_grid: tuple[int, int] = (2, 4)
+    fc_hidden: int = 512
+    flow_norm: float = 0.02
+    intrinsics_channels: bool = False
+    rotation_scale: float = 0.1
+    translation_scale: float = 1.0
+
+
+class TAPEConfig(_Config):
+    """TAPE sizes (the paper: ResNet-50, d_model 512, 2 heads of 256, dropout 0.1)."""
+
+    encoder_depth: Literal[18, 50] = 50
+    encoder_width: int = 64
+    d_model: int = 512
+    heads: int = 2
+    d_k: int = 256
+    d_v: int = 256
+    d_ff: int = 2048
+    dropout: float = 0.1
+
+
+class ModelConfig(_Config):
+    """The networks and their input size (``height x width`` pixels, multiples of 32, at least 64)."""
+
+    height: int = 256
+    width: int = 512
+    ablation: Ablation = "f2fpe"
+    tape: bool = True
+    depth: DepthNetConfig = Field(default_factory=DepthNetConfig)
+    ifg: IFGConfig = Field(default_factory=IFGConfig)
+    pose: PoseNetConfig = Field(default_factory=PoseNetConfig)
+    tape_net: TAPEConfig = Field(default_factory=TAPEConfig)
+
+    @model_validator(mode="after")
+    def _check(self) -> "ModelConfig":
+        if self.height % 32 or self.width % 32 or min(self.height, self.width) < 64:
+            raise ValueError(f"network input {self.height}x{self.width} must be multiples of 32 and at least 64")
+        if self.tape and self.ablation == "baseline":
+            raise ValueError("TAPE reads flow: use it with baseline+ffg, baseline+ifg or f2fpe, not baseline")
+        return self
+
+    @property
+    def uses_ifg(self) -> bool:
+        return self.ablation in ("baseline+ifg", "f2fpe")
+
+    @property
+    def uses_ffg(self) -> bool:
+        return self.ablation in ("baseline+ffg", "f2fpe")
+
+
+class LossConfig(_Config):
+    """Loss weights (the paper: ``[l_sm, l_lr, l_reg, l_pc] = [0.1, 0.4, 0.02, 1.0]``, ``l_pc = 10`` for the
+    Baseline variants, SSIM weight ``alpha = 0.85``).
+
+    Attributes:
+        pose_consistency: ``l_pc``; ``None`` picks the paper's value for the ablation (10 for ``baseline*``
+            without an IFG, 1 otherwise).
+        pose_consistency_reduction: ``sum`` (the paper's ``sum_N ||T' - T||_1``) or ``mean`` (divided by the
+            6N vector elements; see :func:`model.losses.pose_consistency`). We default to ``mean``: with
+            ``sum`` the L1 term's gradient (``l_pc`` per element, of random sign while the two estimators
+            nearly agree) is ~40x the photometric gradient on a pose element, Adam's step normalisation
+            then all but stops both estimators, and from a cold start their poses stay at zero (measured:
+            translation error 0.54 m -> 0.53 m after 120 full-stage steps with ``sum``, -> 0.03 m with
+            ``mean``; tiny model, 40-frame synthetic drive).
+        tape_synthesis: also synthesise frames with TAPE's poses (our reading of the paper: without it TAPE
+            only learns to imitate F2FPE).
+        automask: ignore pixels whose unwarped source already matches better than the warp (monodepth2's
+            auto-masking; beyond the paper, off unless measured to help).
+        backward_pairs: run the pair network on the reversed pairs too (its own backward pose and flow);
+            when False the backward pose synthesis uses the inverse of the forward pose and the flow
+            synthesis runs forward only (half the pair-network cost).
+    """
+
+    alpha: float = 0.85
+    smoothness: float = 0.1
+    left_right: float = 0.4
+    regularisation: float = 0.02
+    pose_consistency: float | None = None
+    pose_consistency_reduction: Literal["sum", "mean"] = "mean"
+    num_scales: int = 4
+    backward_pairs: bool = True
+    tape_synthesis: bool = True
+    automask: bool = False
+
+    def pose_consistency_weight(self, ablation: str) -> float:
+        if self.pose_consistency is not None:
+            return self.pose_consistency
+        return 10.0 if ablation in ("baseline", "baseline+ffg") else 1.0
+
+
+class OptimConfig(_Config):
+    """Adam with the paper's settings; the learning rate halves every ``1 / halvings`` of each stage."""
+
+    lr: float = 2e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    halvings: int = 5
+    weight_decay: float = 0.0
+    grad_clip: float | None = 10.0
+
+
+class DataConfig(_Config):
+    """Windows of ``window`` consecutive frames, ``batch_size`` windows per step, photometric augmentation.
+
+    Augmentation (one draw per window, applied to all its images alike, with probability ``augment_prob``):
+    brightness factor, gamma and per-channel colour factors drawn uniformly from the given ranges.
+    """
+
+    window: int = 3
+    batch_size: int = 4
+    augment_prob: float = 0.5
+    brightness: tuple[float, float] = (0.8, 1.2)
+    gamma: tuple[float, float] = (0.8, 1.2)
+    colour: tuple[float, float] = (0.8, 1.2)
+
+    @model_validator(mode="after")
+    def _check(self) -> "DataConfig":
+        if self.window < 2:
+            raise ValueError("a training window needs at least 2 frames")
+        return self
+
+
+class TrainConfig(_Config):
+    """Everything a training run needs besides its data.
+
+    Attributes:
+        steps: total optimiser steps, both stages together.
+        depth_fraction: the share of ``steps`` spent on stage 1 (DepthNet alone, stereo losses only); the
+            rest trains the whole framework (see :mod:`model.training.schedule`).
+        pc_warmup_fraction: ``l_pc`` ramps linearly from 0 to its weight over this share of stage 2 (not in
+            the paper: from a cold start the L1 consistency between two untrained estimators swamps the
+            photometric gradients and holds both poses at zero; measured in tests/test_training.py).
+        checkpoint_every: write ``last.ckpt`` every this many steps (and at the end).
+        log_every: append a line to ``train_log.jsonl`` every this many steps.
+        amp: bf16 autocast on CUDA (ignored on CPU).
+    """
+
+    preset: str = "paper"
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    loss: LossConfig = Field(default_factory=LossConfig)
+    optim: OptimConfig = Field(default_factory=OptimConfig)
+    data: DataConfig = Field(default_factory=DataConfig)
+    steps: int = 200_000
+    depth_fraction: float = 0.2
+    pc_warmup_fraction: float = 0.25
+    checkpoint_every: int = 1000
+    log_every: int = 20
+    seed: int = 0
+    amp: bool = True
+
+    def to_json(self) -> str:
+        return self.model_dump_json(indent=2)
+
+    @classmethod
+    def from_json(cls, text: str) -> "TrainConfig":
+        return cls.model_validate(json.loads(text))
+
+
+def preset(name: str) -> TrainConfig:
+    """The named preset: ``paper`` (the seed paper's sizes) or ``cpu`` (small, trains on 2 cores).
+
+    ``paper``: 256x512 input, DepthNet on ResNet-50 (monodepth's ResNet variant), PWC-Net IFG, F2FPE with
+    the paper's seven-layer FE, TAPE on ResNet-50 with d_model 512 and 2 heads of 256, window 3, batch 4,
+    Adam (0.9, 0.999) at 2e-4 halved every 1/5 of the iterations (~40 KITTI epochs).
+
+    ``cpu``: 96x320 input, ResNet-18 DepthNet at a quarter width, DIS IFG (no weights), narrow F2FPE with
+    intrinsics channels, a ResNet-18 TAPE at a quarter width with d_model 128; 1600 steps (400 DepthNet-only
+    at ~1 step/s, 1200 full at ~0.4 step/s on 2 cores: about an hour).
+    """
+    if name == "paper":
+        return TrainConfig(preset="paper")
+    if name == "cpu":
+        return TrainConfig(
+            preset="cpu",
+            model=ModelConfig(
+                height=96, width=320,
+                depth=DepthNetConfig(encoder_depth=18, encoder_width=16, decoder_widths=(8, 16, 32, 64, 128)),
+                ifg=IFGConfig(kind="dis", trainable=False, dis_preset="fast"),
+                pose=PoseNetConfig(encoder_widths=(16, 32, 64, 96, 128, 128, 128),
+                                   ffg_widths=(128, 128, 96, 64, 32, 16, 8), pool_grid=(1, 3), fc_hidden=256,
+                                   intrinsics_channels=True),
+                tape_net=TAPEConfig(encoder_depth=18, encoder_width=16, d_model=128, heads=2, d_k=64, d_v=64,
+                                    d_ff=256),
+            ),
+            steps=1600,
+            depth_fraction=0.25,
+            checkpoint_every=100,
+            log_every=10,
+        )
+    raise InputError(f"unknown training preset {name!r} (choose from {', '.join(PRESETS)})", code="bad_preset")

@@ -1,0 +1,226 @@
+"""Training data: sequences resized once into frame stores, and random windows drawn from them.
+
+A :class:`StereoSequence` streams; training needs random access. :class:`FrameStore` reads a sequence
+once, resizes every stereo pair to the network input size and keeps the frames as uint8 ``(n,2,H,W,3)``,
+in memory or in a memory-mapped file under ``cache_dir`` (reused by later runs: KITTI 00-08 at the ``cpu``
+preset's 96x320 is ~4 GB). :class:`WindowSampler` draws windows of consecutive frames and applies the
+photometric augmentation of :class:`~model.training.config.DataConfig`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from model.atomic import atomic_write_text
+from model.camera import StereoCalibration, parse_image_size
+from model.errors import InputError
+from model.sequence import StereoSequence
+from model.training.config import DataConfig
+from model.training.objective import Batch
+
+
+def resize_rgb(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """``(H,W,3)`` uint8 -> ``(height,width,3)`` uint8 (area interpolation when shrinking)."""
+    if image.shape[1] == width and image.shape[0] == height:
+        return image
+    shrink = width < image.shape[1]
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+@dataclass
+class FrameStore:
+    """One sequence at the network size.
+
+    Attributes:
+        name: the sequence's name.
+        frames: ``(n,2,H,W,3)`` uint8, ``[:,0]`` left and ``[:,1]`` right (array or memmap).
+        calibration: the rig scaled to ``W x H``.
+        frame_indices: ``(n,)`` source frame numbers.
+        T_gt: ``(n-1,4,4)`` ground-truth ``T_t_t1`` between consecutive stored frames, or ``None``.
+    """
+
+    name: str
+    frames: np.ndarray
+    calibration: StereoCalibration
+    frame_indices: np.ndarray
+    T_gt: np.ndarray | None
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    @classmethod
+    def from_sequence(cls, sequence: StereoSequence, height: int, width: int, cache_dir: str | Path | None = None,
+                      on_frame: Callable[[], None] | None = None) -> "FrameStore":
+        """Read ``sequence`` once (or reuse its cache under ``cache_dir``) at ``height x width``."""
+        calibration = sequence.calibration.scaled_to(width, height)
+        key = _cache_key(sequence, height, width)
+        data_path = meta_path = None
+        if cache_dir is not None:
+            cache = Path(cache_dir)
+            cache.mkdir(parents=True, exist_ok=True)
+            data_path, meta_path = cache / f"{key}.u8", cache / f"{key}.json"
+            if data_path.is_file() and meta_path.is_file():
+                meta = json.loads(meta_path.read_text())
+                frames = np.memmap(data_path, np.uint8, "r", shape=tuple(meta["shape"]))
+                return cls(sequence.name, frames, calibration, np.asarray(meta["frame_indices"]),
+                           _relative_ground_truth(sequence, np.asarray(meta["frame_indices"])))
+        frames, indices = _read_frames(sequence, height, width, data_path, on_frame)
+        if meta_path is not None:
+            atomic_write_text(meta_path, json.dumps({"shape": list(frames.shape), "frame_indices": indices.tolist(),
+                                                     "name": sequence.name}))
+        return cls(sequence.name, frames, calibration, indices, _relative_ground_truth(sequence, indices))
+
+
+def _cache_key(sequence: StereoSequence, height: int, width: int) -> str:
+    ident = json.dumps([sequence.name, sequence.length, sequence.calibration.to_dict(), height, width], sort_keys=True)
+    safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in (sequence.name or "sequence"))[:40]
+    return f"{safe}-{width}x{height}-{hashlib.sha1(ident.encode()).hexdigest()[:12]}"
+
+
+def _read_frames(sequence: StereoSequence, height: int, width: int, data_path: Path | None,
+                 on_frame: Callable[[], None] | None) -> tuple[np.ndarray, np.ndarray]:
+    """Stream the sequence into a uint8 ``(n,2,H,W,3)`` array (a memmap at ``data_path`` when given)."""
+    if data_path is not None and sequence.length is not None:
+        tmp = data_path.with_suffix(".partial")
+        frames = np.memmap(tmp, np.uint8, "w+", shape=(sequence.length, 2, height, width, 3))
+        indices = []
+        for i, frame in enumerate(sequence):
+            if i >= sequence.length:
+                raise InputError(f"sequence {sequence.name!r} yields more frames than its length {sequence.length}")
+            frames[i, 0] = resize_rgb(frame.left, width, height)
+            frames[i, 1] = resize_rgb(frame.right, width, height)
+            indices.append(frame.index)
+            if on_frame:
+                on_frame()
+        frames.flush()
+        n = len(indices)
+        del frames
+        tmp.replace(data_path)
+        return np.memmap(data_path, np.uint8, "r", shape=(n, 2, height, width, 3))[:n], np.asarray(indices)
+    pairs, indices = [], []
+    for frame in sequence:
+        pairs.append(np.stack([resize_rgb(frame.left, width, height), resize_rgb(frame.right, width, height)]))
+        indices.append(frame.index)
+        if on_frame:
+            on_frame()
+    if not pairs:
+        raise InputError(f"sequence {sequence.name!r} has no frames", code="empty_sequence")
+    return np.stack(pairs), np.asarray(indices)
+
+
+def _relative_ground_truth(sequence: StereoSequence, indices: np.ndarray) -> np.ndarray | None:
+    if sequence.ground_truth is None:
+        return None
+    try:
+        return sequence.ground_truth.select(indices).relative_motions()
+    except KeyError:  # ground truth does not cover every frame: use none rather than a partial one
+        return None
+
+
+class WindowSampler:
+    """Random windows of ``config.window`` consecutive stored frames from a list of frame stores.
+
+    ``sample(batch_size) -> Batch`` on the CPU (float images in [0,1], augmented). Its generator state is
+    :attr:`rng`, saved in checkpoints for an exact resume.
+    """
+
+    def __init__(self, stores: Sequence[FrameStore], config: DataConfig, seed: int = 0) -> None:
+        self.stores = list(stores)
+        self.config = config
+        self.windows = [(s, start) for s, store in enumerate(self.stores)
+                        for start in range(len(store) - config.window + 1)]
+        if not self.windows:
+            raise InputError(f"no training window of {config.window} frames: the sequences are too short",
+                             code="too_few_frames")
+        self.rng = np.random.default_rng(seed)
+        self.has_ground_truth = all(store.T_gt is not None for store in self.stores)
+
+    def sample(self, batch_size: int) -> Batch:
+        cfg = self.config
+        picks = self.rng.integers(0, len(self.windows), size=batch_size)
+        images, Ks, baselines, gts = [], [], [], []
+        for pick in picks:
+            s, start = self.windows[pick]
+            store = self.stores[s]
+            images.append(np.asarray(store.frames[start:start + cfg.window]))
+            Ks.append(store.calibration.K)
+            baselines.append(store.calibration.baseline_m)
+            if self.has_ground_truth:
+                gts.append(store.T_gt[start:start + cfg.window - 1])
+        x = torch.from_numpy(np.stack(images)).permute(0, 1, 2, 5, 3, 4).float() / 255.0  # (B,n,2,3,H,W)
+        x = self.augment(x)
+        return Batch(
+            left=x[:, :, 0].contiguous(), right=x[:, :, 1].contiguous(),
+            K=torch.from_numpy(np.stack(Ks)).float(),
+            baseline_m=torch.tensor(baselines, dtype=torch.float32),
+            T_gt=torch.from_numpy(np.stack(gts)).float() if self.has_ground_truth else None,
+        )
+
+    def augment(self, x: torch.Tensor) -> torch.Tensor:
+        """Brightness, gamma and colour shifts, one draw per window for all its images: ``(B,...,3,H,W)``."""
+        cfg = self.config
+        b = x.shape[0]
+        if cfg.augment_prob <= 0:
+            return x
+        apply = self.rng.random(b) < cfg.augment_prob
+        gamma = np.where(apply, self.rng.uniform(*cfg.gamma, b), 1.0)
+        brightness = np.where(apply, self.rng.uniform(*cfg.brightness, b), 1.0)
+        colour = np.where(apply[:, None], self.rng.uniform(*cfg.colour, (b, 3)), 1.0)
+        shape = (b,) + (1,) * (x.ndim - 4) + (3, 1, 1)
+        gain = torch.from_numpy(brightness[:, None] * colour).float().reshape(shape)
+        gamma_t = torch.from_numpy(gamma).float().reshape((b,) + (1,) * (x.ndim - 1))
+        return (x.clamp_min(0) ** gamma_t * gain).clamp(0.0, 1.0)
+
+
+SYNTHETIC_PREFIX = "synthetic:"
+
+
+def open_training_sequences(specs: Sequence[str], sequence_ids: Sequence[str] = (),
+                            work_dir: str | Path | None = None) -> list[StereoSequence]:
+    """Open training inputs: paths for :func:`model.data.open_sequence` or synthetic specs.
+
+    ``sequence_ids`` (e.g. KITTI ``00`` .. ``08``) are opened under every path that is a dataset root. A
+    synthetic spec is ``synthetic:PRESET[:frames=N][:seed=S][:size=HxW]`` and renders
+    :func:`model.synthetic.make_sequence` (default 200 frames, seed 0, the preset's size).
+    """
+    sequences = []
+    for spec in specs:
+        spec = str(spec)
+        if spec.startswith(SYNTHETIC_PREFIX):
+            sequences.append(_synthetic_sequence(spec))
+            continue
+        from model.data import open_sequence
+
+        for sequence_id in (list(sequence_ids) or [None]):
+            sequences.append(open_sequence(spec, sequence_id=sequence_id, work_dir=work_dir))
+    if not sequences:
+        raise InputError("no training data given", code="no_data")
+    return sequences
+
+
+def _synthetic_sequence(spec: str) -> StereoSequence:
+    from model.synthetic import make_sequence
+
+    parts = spec[len(SYNTHETIC_PREFIX):].split(":")
+    options: dict = {"preset": parts[0] or "kitti-like", "frames": 200, "seed": 0, "size": None}
+    for part in parts[1:]:
+        key, _, value = part.partition("=")
+        try:
+            if key in ("frames", "seed"):
+                options[key] = int(value)
+            elif key == "size":
+                options["size"] = parse_image_size(value)
+            else:
+                raise ValueError(key)
+        except ValueError:
+            raise InputError(f"bad synthetic spec {spec!r}: use synthetic:PRESET[:frames=N][:seed=S][:size=HxW]",
+                             code="bad_option") from None
+    return make_sequence(**options)

@@ -1,0 +1,231 @@
+"""The training objective: one forward pass of the framework over a batch of windows and its losses.
+
+For a window of ``n`` frames (``N = n - 1`` pairs) and a batch of ``B`` windows:
+
+* DepthNet reads every left image; its left/right inverse depths give the **stereo** syntheses (left from
+  right, right from left), the left-right consistency, smoothness and regularisation terms, at every scale
+  (each scale against images area-downsampled to it, as in monodepth; the finer monodepth2 variant that
+  upsamples every scale to the input costs three times as much on a CPU).
+* The pair network (F2FPE or a Baseline) reads every pair in **both directions**, ``(t, t+1)`` and
+  ``(t+1, t)`` (``backward_pairs``; else only forward, and the backward pose is the forward one inverted):
+  its pose ``T_a_b`` and the depth of frame ``b`` synthesise frame ``b`` from frame ``a`` (**pose**
+  synthesis); its final flow ``F_{a->b}`` synthesises frame ``a`` from frame ``b`` (**flow** synthesis).
+  A trainable IFG (PWC-Net) gets the flow synthesis on its own flow too.
+* TAPE reads the window's DF-Groups (left inverse depth of t and t+1, forward flow) and predicts the
+  window's forward poses; ``L_pc`` ties them to the pair network's, and (``tape_synthesis``) they also
+  synthesise frame t+1 from frame t.
+
+``L_all = L_is + l_pc L_pc + l_sm L_sm + l_lr L_lr + l_reg L_reg`` with ``L_is`` the sum of the synthesis
+terms (each averaged over its scales). Stage ``depth`` keeps only the stereo terms.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+
+from model.geometry_torch import pose_vector_to_matrix, rotation_angle, se3_inverse
+from model.losses import (disparity_regularisation, edge_aware_smoothness, left_right_consistency, masked_mean,
+                          photometric_error, pose_consistency)
+from model.networks.depth_net import disparity_to_depth
+from model.networks.framework import VOFramework, flow_scale_px
+from model.training.config import LossConfig
+from model.warping import resize_flow, warp_by_disparity, warp_by_flow, warp_by_pose
+
+
+@dataclass
+class Batch:
+    """A batch of training windows (tensors on the training device).
+
+    Attributes:
+        left, right: ``(B,n,3,H,W)`` float images in [0,1] at the network input size.
+        K: ``(B,3,3)`` intrinsics at the network input size, pixels.
+        baseline_m: ``(B,)`` stereo baselines, metres.
+        T_gt: ``(B,n-1,4,4)`` ground-truth ``T_t_t1`` of each pair, or ``None``.
+    """
+
+    left: torch.Tensor
+    right: torch.Tensor
+    K: torch.Tensor
+    baseline_m: torch.Tensor
+    T_gt: torch.Tensor | None = None
+
+    def to(self, device: torch.device) -> "Batch":
+        move = (lambda t: None if t is None else t.to(device, non_blocking=True))
+        return Batch(move(self.left), move(self.right), move(self.K), move(self.baseline_m), move(self.T_gt))
+
+
+@dataclass
+class ObjectiveOutput:
+    """Result of :func:`framework_losses`.
+
+    Attributes:
+        total: the scalar loss to back-propagate.
+        terms: each term's value (floats, for the log).
+        poses: ``(B,N,6)`` the pair network's forward ``T_t_t1`` vectors (detached), ``None`` in stage depth.
+    """
+
+    total: torch.Tensor
+    terms: dict[str, float] = field(default_factory=dict)
+    poses: torch.Tensor | None = None
+
+
+def synthesis_error(synthesised: torch.Tensor, target: torch.Tensor, unwarped: torch.Tensor | None,
+                     cfg: LossConfig) -> torch.Tensor:
+    """Mean photometric error of a synthesis; with ``automask``, pixels the unwarped source explains better
+    than the synthesis are left out (monodepth2's auto-mask)."""
+    error = photometric_error(synthesised, target, cfg.alpha)
+    if cfg.automask and unwarped is not None:
+        identity = photometric_error(unwarped, target, cfg.alpha)
+        return masked_mean(error, (error < identity).to(error.dtype))
+    return error.mean()
+
+
+def image_pyramid(images: torch.Tensor, num_scales: int) -> list[torch.Tensor]:
+    """``images (P,C,H,W)`` and their area-downsampled versions at ``1/2^s``, ``s = 0..num_scales-1``."""
+    pyramid = [images]
+    for _ in range(1, num_scales):
+        pyramid.append(F.avg_pool2d(pyramid[-1], 2))
+    return pyramid
+
+
+def scale_intrinsics(K: torch.Tensor, factor: float) -> torch.Tensor:
+    """``K (P,3,3)`` of an image resized by ``factor`` (pixel centres at integers, as in ``scaled_to``)."""
+    if factor == 1.0:
+        return K
+    K = K.clone()
+    K[:, :2, :2] *= factor
+    K[:, :2, 2] = (K[:, :2, 2] + 0.5) * factor - 0.5
+    return K
+
+
+def _pose_synthesis(sources: list[torch.Tensor], targets: list[torch.Tensor], target_disps: list[torch.Tensor],
+                    T_source_target: torch.Tensor, K: torch.Tensor, baseline_m: torch.Tensor,
+                    cfg: LossConfig) -> torch.Tensor:
+    """Pose synthesis term of the targets from the sources, averaged over the scales.
+
+    ``sources``/``targets``: image pyramids (``(P,3,H/2^s,W/2^s)`` per scale); ``target_disps``: the
+    target's left disparity ``(P,1,H/2^s,W/2^s)`` per scale; ``T_source_target (P,4,4)``; ``K`` at scale 0.
+    """
+    total = 0.0
+    for s, (source, target, disp) in enumerate(zip(sources, targets, target_disps)):
+        K_s = scale_intrinsics(K, 0.5**s)
+        depth = disparity_to_depth(disp, K_s[:, 0, 0], baseline_m, disp.shape[-1])
+        synthesised, _ = warp_by_pose(source, depth, T_source_target, K_s)
+        total = total + synthesis_error(synthesised, target, source, cfg)
+    return total / len(target_disps)
+
+
+def _flow_synthesis(flows: list[torch.Tensor], img0: list[torch.Tensor], img1: list[torch.Tensor],
+                    cfg: LossConfig) -> torch.Tensor:
+    """Flow synthesis term: ``img0`` from ``img1`` (pyramids) with each scale's ``F_{0->1}``, averaged."""
+    total = 0.0
+    for flow, target, source in zip(flows, img0, img1):
+        flow = resize_flow(flow.float(), tuple(target.shape[-2:]))
+        total = total + synthesis_error(warp_by_flow(source, flow), target, source, cfg)
+    return total / len(flows)
+
+
+def stereo_terms(disps: list[torch.Tensor], lefts: list[torch.Tensor], rights: list[torch.Tensor],
+                 cfg: LossConfig) -> dict[str, torch.Tensor]:
+    """Stereo synthesis, left-right, smoothness and regularisation terms for DepthNet outputs ``disps``
+    (per scale ``(P,2,h,w)``) of the image pyramids ``lefts``/``rights`` (same sizes), averaged over scales."""
+    stereo = lr = smooth = reg = 0.0
+    for s, (disp, left, right) in enumerate(zip(disps, lefts, rights)):
+        disp = disp.float()
+        width = disp.shape[-1]
+        d_left, d_right = disp[:, :1], disp[:, 1:]
+        left_hat, _ = warp_by_disparity(right, -d_left * width)
+        right_hat, _ = warp_by_disparity(left, d_right * width)
+        stereo = stereo + synthesis_error(left_hat, left, None, cfg) + synthesis_error(right_hat, right, None, cfg)
+        lr = lr + left_right_consistency(d_left, d_right)
+        smooth = smooth + (edge_aware_smoothness(d_left, left) + edge_aware_smoothness(d_right, right)) / 2**s
+        reg = reg + disparity_regularisation(disp)
+    n = len(disps)
+    return {"stereo": stereo / n, "left_right": lr / n, "smoothness": smooth / n, "regularisation": reg / n}
+
+
+def _pair_pyramids(frame_pyramid: list[torch.Tensor], b: int, n: int) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """Directed pairs from per-frame pyramids (``(b*n,3,h,w)`` per scale): first images and second images,
+    forward pairs ``(t, t+1)`` first, then backward pairs ``(t+1, t)``, each ``(2*b*(n-1),3,h,w)``."""
+    first, second = [], []
+    for level in frame_pyramid:
+        frames = level.reshape(b, n, *level.shape[1:])
+        img_t, img_t1 = frames[:, :-1].flatten(0, 1), frames[:, 1:].flatten(0, 1)
+        first.append(torch.cat([img_t, img_t1]))
+        second.append(torch.cat([img_t1, img_t]))
+    return first, second
+
+
+def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str,
+                     pc_factor: float = 1.0) -> ObjectiveOutput:
+    """Forward ``net`` on ``batch`` and compute the losses of ``stage`` (``depth`` or ``full``); ``l_pc`` is
+    scaled by ``pc_factor`` (the schedule's warm-up)."""
+    b, n = batch.left.shape[:2]
+    h, w = batch.left.shape[-2:]
+    pairs = n - 1
+    left = batch.left.flatten(0, 1)
+    right = batch.right.flatten(0, 1)
+    disps = net.depth_net(left)[: cfg.num_scales]
+    scales = len(disps)
+    left_pyramid = image_pyramid(left, scales)
+    terms = stereo_terms(disps, left_pyramid, image_pyramid(right, scales), cfg)
+    total = (terms["stereo"] + cfg.smoothness * terms["smoothness"] + cfg.left_right * terms["left_right"]
+             + cfg.regularisation * terms["regularisation"])
+    poses = None
+    if stage == "full":
+        fwd = b * pairs
+        pyr0, pyr1 = _pair_pyramids(left_pyramid, b, n)  # directed pairs: forward (t, t+1) then backward
+        K_pairs = batch.K.repeat_interleave(pairs, 0).repeat(2, 1, 1)
+        base_pairs = batch.baseline_m.repeat_interleave(pairs).repeat(2)
+        run = 2 * fwd if cfg.backward_pairs else fwd
+        out = net.pose_net(pyr0[0][:run], pyr1[0][:run], K_pairs[:run], need_flow=True)
+        T_fwd = pose_vector_to_matrix(out.pose[:fwd].float())
+        T_bwd = pose_vector_to_matrix(out.pose[fwd:].float()) if cfg.backward_pairs else se3_inverse(T_fwd)
+        left_disps = [d[:, :1].float().reshape(b, n, 1, *d.shape[-2:]) for d in disps]
+        # the pose synthesis of pair (a, b) renders frame b from frame a with b's depth and T_a_b
+        target_disps = [torch.cat([d[:, 1:].flatten(0, 1), d[:, :-1].flatten(0, 1)]) for d in left_disps]
+        terms["pose"] = _pose_synthesis(pyr0, pyr1, target_disps, torch.cat([T_fwd, T_bwd]), K_pairs, base_pairs,
+                                        cfg)
+        total = total + terms["pose"]
+        flow_targets, flow_sources = [p[:run] for p in pyr0], [p[:run] for p in pyr1]
+        if out.flows is not None:
+            terms["flow"] = _flow_synthesis(out.flows, flow_targets, flow_sources, cfg)
+            total = total + terms["flow"]
+        if out.initial_flow is not None and out.initial_flow.requires_grad:
+            terms["initial_flow"] = _flow_synthesis([out.initial_flow], flow_targets, flow_sources, cfg)
+            total = total + terms["initial_flow"]
+        poses = out.pose[:fwd].reshape(b, pairs, 6)
+        if net.tape is not None:
+            flow = out.flows[0] if out.flows is not None else out.initial_flow
+            max_disp = net.config.depth.max_disp
+            d0 = left_disps[0]
+            groups = torch.cat([d0[:, :-1] / max_disp, d0[:, 1:] / max_disp,
+                                flow[:fwd].reshape(b, pairs, 2, h, w) / flow_scale_px(net.config)], dim=2)
+            tape_poses = net.tape(groups).float()
+            terms["pose_consistency"] = pose_consistency(tape_poses, poses.float(), cfg.pose_consistency_reduction)
+            weight = pc_factor * cfg.pose_consistency_weight(net.config.ablation)
+            total = total + weight * terms["pose_consistency"]
+            if cfg.tape_synthesis:
+                T_tape = pose_vector_to_matrix(tape_poses.flatten(0, 1))
+                terms["tape_pose"] = _pose_synthesis([p[:fwd] for p in pyr0], [p[:fwd] for p in pyr1],
+                                                     [t[:fwd] for t in target_disps], T_tape, K_pairs[:fwd],
+                                                     base_pairs[:fwd], cfg)
+                total = total + terms["tape_pose"]
+        poses = poses.detach()
+    terms = {k: float(v.detach()) for k, v in terms.items()}
+    terms["total"] = float(total.detach())
+    return ObjectiveOutput(total=total, terms=terms, poses=poses)
+
+
+def pose_errors(poses: torch.Tensor, T_gt: torch.Tensor) -> dict[str, float]:
+    """Mean translation error (m) and rotation error (deg) of predicted ``T_t_t1`` vectors ``(B,N,6)`` against
+    ground truth ``(B,N,4,4)``: the norm of the translation part and the angle of ``inv(T_gt) @ T_pred``."""
+    T_pred = pose_vector_to_matrix(poses.double())
+    error = se3_inverse(T_gt.double()) @ T_pred
+    return {
+        "translation_error_m": float(error[..., :3, 3].norm(dim=-1).mean()),
+        "rotation_error_deg": float(torch.rad2deg(rotation_angle(error[..., :3, :3])).mean()),
+    }

@@ -1,0 +1,107 @@
+"""``tgvo train`` (train the learned model) and ``tgvo bench model`` (its compute and speed).
+
+``tgvo train --config cpu --data PATH [--data PATH ...] --out DIR`` trains with the named preset and
+leaves ``DIR/last.ckpt``, ``DIR/config.json`` and ``DIR/train_log.jsonl``; ``--resume DIR/last.ckpt``
+continues a run (its own config is used; ``--steps`` may extend it). ``PATH`` is anything
+:func:`model.data.open_sequence` reads (with ``--sequence-id`` for a KITTI dataset root) or a synthetic
+spec ``synthetic:PRESET[:frames=N][:seed=S][:size=HxW]``.
+
+Exit codes: 0 on success, 2 when an input or option is unusable (message on stderr, no traceback).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Optional
+
+import typer
+
+USAGE_ERROR = 2
+
+
+def register(app: typer.Typer, bench: typer.Typer) -> None:
+    """Add ``tgvo train`` and ``tgvo bench model``."""
+
+    @app.command("train")
+    def train(
+        config: str = typer.Option("cpu", "--config", help="preset: paper | cpu"),
+        data: list[str] = typer.Option(..., "--data", help="training input (repeat for several)"),
+        sequence_id: list[str] = typer.Option([], "--sequence-id", help="KITTI sequence under a dataset root "
+                                              "(repeat: --sequence-id 00 --sequence-id 01 ...)"),
+        steps: Optional[int] = typer.Option(None, "--steps", min=1, help="total steps (default: the preset's)"),
+        out: Path = typer.Option(Path("tgvo-train"), "--out", help="output folder"),
+        resume: Optional[Path] = typer.Option(None, "--resume", help="continue from this checkpoint"),
+        seed: Optional[int] = typer.Option(None, "--seed", help="random seed (default: the preset's, 0)"),
+        ablation: Optional[str] = typer.Option(None, "--ablation",
+                                               help="baseline | baseline+ffg | baseline+ifg | f2fpe"),
+        tape: Optional[bool] = typer.Option(None, "--tape/--no-tape", help="train with TAPE and l_pc"),
+        pose_consistency: Optional[float] = typer.Option(None, "--l-pc", help="weight of the pose consistency"),
+        device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
+        cache: Optional[Path] = typer.Option(None, "--cache", help="memory-map resized frames here (large data)"),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
+    ) -> None:
+        """Train DepthNet, F2FPE and TAPE self-supervised on stereo sequences."""
+        from tqdm import tqdm
+
+        from model.errors import InputError
+        from model.training.config import preset
+        from model.training.data import open_training_sequences
+        from model.training.trainer import Trainer
+
+        try:
+            cfg = preset(config)
+            model_update = {k: v for k, v in {"ablation": ablation, "tape": tape}.items() if v is not None}
+            if model_update:
+                cfg = cfg.model_copy(update={"model": type(cfg.model).model_validate(
+                    {**cfg.model.model_dump(), **model_update})})
+            if pose_consistency is not None:
+                loss = cfg.loss.model_copy(update={"pose_consistency": pose_consistency})
+                cfg = cfg.model_copy(update={"loss": loss})
+            if seed is not None:
+                cfg = cfg.model_copy(update={"seed": seed})
+            sequences = open_training_sequences(data, sequence_id, work_dir=out / "extract")
+        except (InputError, ValueError) as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(USAGE_ERROR) from None
+        bar = tqdm(total=steps or cfg.steps, desc="training", unit="step", disable=quiet)
+
+        def on_step(done: int, total: int, terms: dict) -> None:
+            bar.total = total
+            bar.update(done - bar.n)
+            bar.set_postfix(loss=f"{terms.get('total', float('nan')):.4f}", refresh=False)
+
+        try:
+            result = Trainer(cfg, sequences, out, device=device, cache_dir=cache, on_step=on_step).run(
+                resume=resume, steps=steps)
+        except InputError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(USAGE_ERROR) from None
+        finally:
+            bar.close()
+        typer.echo(json.dumps({"checkpoint": str(result.checkpoint), "log": str(result.log), "steps": result.steps,
+                               "last": result.last_terms}))
+
+    @bench.command("model")
+    def bench_model_cmd(
+        json_out: Path = typer.Option(..., "--json", help="write the results here (JSON)"),
+        presets: str = typer.Option("cpu,paper", "--presets", help="comma-separated presets"),
+        device: str = typer.Option("cpu", "--device", help="cpu | cuda | auto"),
+        pose_batch: int = typer.Option(8, "--pose-batch", min=1, help="pairs per pose-path call"),
+        train_batch: int = typer.Option(1, "--train-batch", min=1, help="windows per training forward"),
+        seconds: float = typer.Option(2.0, "--seconds", min=0.0, help="minimum timing per measurement"),
+    ) -> None:
+        """Parameters, GFLOP and throughput of the pose path and the training forward, per preset."""
+        from model.atomic import atomic_write_text
+        from model.networks.benchmark import bench_model
+        from model.training.config import PRESETS
+        from model.training.trainer import resolve_device
+
+        names = tuple(p.strip() for p in presets.split(",") if p.strip())
+        unknown = [n for n in names if n not in PRESETS]
+        if unknown or not names:
+            typer.echo(f"error: unknown presets {unknown} (choose from {', '.join(PRESETS)})", err=True)
+            raise typer.Exit(USAGE_ERROR)
+        report = bench_model(names, resolve_device(device), pose_batch, train_batch, seconds)
+        atomic_write_text(json_out, json.dumps(report, indent=2))
+        typer.echo(json.dumps(report, indent=2))

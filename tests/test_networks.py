@@ -1,0 +1,237 @@
+"""The learned networks: output shapes at two input sizes, pose-vector geometry, gradient flow, FLOP bench."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from model import geometry
+from model import geometry_torch as gt
+from model.networks.baseline import Baseline
+from model.networks.depth_net import DepthNet, disparity_to_depth
+from model.networks.dis_flow import DISFlow
+from model.networks.f2fpe import F2FPE, FeatureEncoder, FinalFlowGenerator, PoseEstimator
+from model.networks.framework import VOFramework
+from model.networks.pwc_net import PWCNet, correlation
+from model.networks.resnet import ResNetEncoder
+from model.networks.tape import TAPE
+from model.training.config import DepthNetConfig, IFGConfig, ModelConfig, PoseNetConfig, TAPEConfig, preset
+from model.training.objective import Batch, framework_losses
+from services.cli import build_app
+
+SIZES = [(64, 160), (96, 224)]
+SMALL_PWC = dict(pyramid_widths=(4, 8, 8, 12, 12, 16), estimator_widths=(8, 8, 8), context_widths=(8, 8, 8, 8, 8, 8))
+SMALL_FE = (4, 8, 8, 16, 16, 16, 16)
+
+
+def _images(b: int, h: int, w: int, seed: int = 0) -> torch.Tensor:
+    return torch.rand(b, 3, h, w, generator=torch.Generator().manual_seed(seed))
+
+
+def _K(b: int, h: int, w: int) -> torch.Tensor:
+    return torch.tensor([[0.8 * w, 0.0, w / 2], [0.0, 0.8 * w, h / 2], [0.0, 0.0, 1.0]]).expand(b, 3, 3).clone()
+
+
+def tiny_model_config(h: int = 64, w: int = 160, ifg: str = "dis", **update) -> ModelConfig:
+    """A framework small enough to run forward and backward in well under a second."""
+    ifg_cfg = (IFGConfig(kind="dis") if ifg == "dis" else
+               IFGConfig(kind="pwc", pwc_pyramid_widths=SMALL_PWC["pyramid_widths"],
+                         pwc_estimator_widths=SMALL_PWC["estimator_widths"],
+                         pwc_context_widths=SMALL_PWC["context_widths"]))
+    fields = dict(
+        height=h, width=w, ifg=ifg_cfg,
+        depth=DepthNetConfig(encoder_depth=18, encoder_width=8, decoder_widths=(4, 8, 16, 32, 64)),
+        pose=PoseNetConfig(encoder_widths=SMALL_FE, ffg_widths=(16, 16, 16, 8, 8, 8, 4), pool_grid=(1, 2),
+                           fc_hidden=32, intrinsics_channels=True),
+        tape_net=TAPEConfig(encoder_depth=18, encoder_width=8, d_model=64, heads=2, d_k=32, d_v=32, d_ff=64),
+    )
+    return ModelConfig(**{**fields, **update})
+
+
+# ------------------------------------------------------------------------------------------ geometry (torch)
+
+
+def test_pose_vector_matches_numpy_geometry_both_ways():
+    rng = np.random.default_rng(0)
+    vectors = np.concatenate([rng.uniform(-0.6, 0.6, (20, 3)), rng.uniform(-3, 3, (20, 3))], axis=1)
+    T_np = geometry.pose_vector_to_matrix(vectors)
+    T_t = gt.pose_vector_to_matrix(torch.from_numpy(vectors))
+    np.testing.assert_allclose(T_t.numpy(), T_np, atol=1e-12)
+    np.testing.assert_allclose(gt.matrix_to_pose_vector(T_t).numpy(), vectors, atol=1e-10)
+    np.testing.assert_allclose(gt.se3_inverse(T_t).numpy(), geometry.se3_inverse(T_np), atol=1e-12)
+    np.testing.assert_allclose(gt.se3_compose(T_t[:-1], T_t[1:]).numpy(), T_np[:-1] @ T_np[1:], atol=1e-12)
+    np.testing.assert_allclose(gt.rotation_angle(T_t[:, :3, :3]).numpy(),
+                               geometry.rotation_angle(T_np[:, :3, :3]), atol=1e-6)
+
+
+def test_pose_vector_to_matrix_is_differentiable():
+    vector = torch.tensor([[0.1, -0.2, 0.05, 0.3, -0.1, 1.0]], dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(gt.pose_vector_to_matrix, (vector,))
+
+
+# ------------------------------------------------------------------------------------------ shapes
+
+
+@pytest.mark.parametrize("depth,channels", [(18, [8, 8, 16, 32, 64]), (50, [8, 32, 64, 128, 256])])
+@pytest.mark.parametrize("h,w", SIZES)
+def test_resnet_encoder_pyramid(depth, channels, h, w):
+    enc = ResNetEncoder(depth, in_channels=4, base_width=8)
+    feats = enc(torch.rand(2, 4, h, w))
+    assert enc.channels == channels
+    assert [tuple(f.shape) for f in feats] == [(2, c, -(-h // 2**(i + 1)), -(-w // 2**(i + 1)))
+                                               for i, c in enumerate(channels)]
+
+
+@pytest.mark.parametrize("h,w", SIZES)
+def test_depth_net_four_scales_in_range(h, w):
+    net = DepthNet(encoder_depth=18, encoder_width=8, decoder_widths=(4, 8, 16, 32, 64))
+    disps = net(_images(2, h, w))
+    assert [tuple(d.shape) for d in disps] == [(2, 2, h // 2**s, w // 2**s) for s in range(4)]
+    for d in disps:
+        assert float(d.detach().min()) >= net.min_disp and float(d.detach().max()) <= net.max_disp
+    depth = disparity_to_depth(disps[0][:, :1], torch.full((2,), 0.8 * w), torch.full((2,), 0.5), w)
+    expected = 0.8 * w * 0.5 / (disps[0][:, :1] * w)
+    torch.testing.assert_close(depth, expected)
+
+
+@pytest.mark.parametrize("h,w", SIZES)
+def test_pwc_net_flow_at_input_size(h, w):
+    net = PWCNet(**SMALL_PWC)
+    flow = net(_images(2, h, w, 0), _images(2, h, w, 1))
+    assert flow.shape == (2, 2, h, w)
+    assert torch.isfinite(flow).all()
+
+
+def test_correlation_peaks_at_the_true_shift():
+    f1 = torch.randn(1, 8, 16, 20)
+    f2 = torch.roll(f1, shifts=(1, -2), dims=(2, 3))  # f2(x + d) = f1(x) for d = (dy=1, dx=-2)
+    cost = correlation(f1, f2, 4)
+    assert cost.shape == (1, 81, 16, 20)
+    best = cost[0, :, 5:-5, 5:-5].mean(dim=(1, 2)).argmax().item()
+    assert divmod(best, 9) == (1 + 4, -2 + 4)
+
+
+@pytest.mark.parametrize("h,w", SIZES)
+def test_dis_flow_recovers_a_shift_without_gradient(h, w):
+    base = _images(1, h + 8, w + 8)
+    base = torch.nn.functional.avg_pool2d(base, 3, 1, 1)  # smoother texture tracks better
+    img0, img1 = base[..., 4:4 + h, 4:4 + w], base[..., 4:4 + h, 2:2 + w]  # content moves 2 px right
+    flow = DISFlow("medium")(img0, img1)
+    assert flow.shape == (1, 2, h, w) and not flow.requires_grad
+    inner = flow[:, :, 8:-8, 8:-8]
+    assert abs(float(inner[:, 0].median()) - 2.0) < 0.3 and abs(float(inner[:, 1].median())) < 0.3
+
+
+@pytest.mark.parametrize("h,w", SIZES)
+def test_f2fpe_parts_shapes(h, w):
+    enc = FeatureEncoder(4, SMALL_FE)
+    feats = enc(torch.rand(2, 4, h, w))
+    assert len(feats) == 7 and feats[-1].shape[:2] == (2, 16)
+    ffg = FinalFlowGenerator(SMALL_FE)
+    flows = ffg(feats, (h, w), initial_flow=torch.ones(2, 2, h, w))
+    assert [tuple(f.shape) for f in flows] == [(2, 2, h // 2**s, w // 2**s) for s in range(4)]
+    # freshly initialised heads predict no residual: the final flow starts at the initial flow (rescaled)
+    torch.testing.assert_close(flows[2], torch.full_like(flows[2], 0.25))
+    pose = PoseEstimator(16, (1, 2), 32)(feats[-1])
+    assert pose.shape == (2, 6)
+
+
+@pytest.mark.parametrize("ifg", ["dis", "pwc"])
+@pytest.mark.parametrize("h,w", SIZES)
+def test_f2fpe_and_baseline_outputs(ifg, h, w):
+    ifg_net = DISFlow() if ifg == "dis" else PWCNet(**SMALL_PWC)
+    img0, img1, K = _images(3, h, w, 0), _images(3, h, w, 1), _K(3, h, w)
+    out = F2FPE(ifg_net, SMALL_FE, intrinsics_channels=True, pool_grid=(1, 2), fc_hidden=32)(img0, img1, K)
+    assert out.pose.shape == (3, 6)
+    assert out.initial_flow.shape == (3, 2, h, w)
+    assert [tuple(f.shape) for f in out.flows] == [(3, 2, h // 2**s, w // 2**s) for s in range(4)]
+    pose_only = F2FPE(ifg_net, SMALL_FE, use_ffg=False, pool_grid=(1, 2), fc_hidden=32)(img0, img1, need_flow=False)
+    assert pose_only.flows is None and pose_only.pose.shape == (3, 6)
+    base = Baseline(SMALL_FE, use_ffg=True, pool_grid=(1, 2), fc_hidden=32)(img0, img1)
+    assert base.pose.shape == (3, 6) and base.initial_flow is None and len(base.flows) == 4
+
+
+@pytest.mark.parametrize("h,w", SIZES)
+def test_tape_one_pose_per_df_group(h, w):
+    net = TAPE(encoder_depth=18, encoder_width=8, d_model=64, heads=2, d_k=32, d_v=32, d_ff=64).eval()
+    groups = torch.rand(2, 3, 4, h, w)
+    poses = net(groups)
+    assert poses.shape == (2, 3, 6)
+    # attention mixes the window: changing one group changes the other groups' poses too
+    net.out.weight.data.normal_(std=0.1)
+    before = net(groups)
+    groups[:, 2] = torch.rand(2, 4, h, w)
+    after = net(groups)
+    assert not torch.allclose(before[:, 0], after[:, 0])
+    with pytest.raises(ValueError, match="heads\\*d_v"):
+        TAPE(encoder_depth=18, d_model=64, heads=2, d_k=32, d_v=16)
+
+
+def test_paper_preset_matches_the_paper_sizes():
+    cfg = preset("paper")
+    assert (cfg.model.height, cfg.model.width) == (256, 512)
+    assert (cfg.data.window, cfg.data.batch_size, cfg.optim.lr, cfg.optim.betas) == (3, 4, 2e-4, (0.9, 0.999))
+    t = cfg.model.tape_net
+    assert (t.encoder_depth, t.d_model, t.heads, t.d_k, t.d_v, t.dropout) == (50, 512, 2, 256, 256, 0.1)
+    assert cfg.model.ifg.kind == "pwc" and cfg.model.ifg.search_range == 4
+    net = VOFramework(cfg.model, parts=("pose",))
+    assert len(net.pose_net.encoder.layers) == 7 and len(net.pose_net.ffg.deconvs) == 7
+    counts = net.parameter_counts()
+    assert 8e6 < counts["ifg"] < 1.1e7  # PWC-Net is ~9 M parameters
+
+
+# ------------------------------------------------------------------------------------------ gradients
+
+
+@pytest.mark.parametrize("ifg,ablation", [("dis", "f2fpe"), ("pwc", "f2fpe"), ("dis", "baseline+ffg")])
+def test_gradients_reach_every_learnable_parameter(ifg, ablation):
+    torch.manual_seed(0)
+    cfg = tiny_model_config(ifg=ifg, ablation=ablation)
+    net = VOFramework(cfg).train()
+    b, n, h, w = 1, 3, cfg.height, cfg.width
+    batch = Batch(torch.rand(b, n, 3, h, w), torch.rand(b, n, 3, h, w), _K(b, h, w), torch.full((b,), 0.5))
+    optimizer = torch.optim.SGD(net.parameters(), lr=1e-3)
+    for _ in range(2):  # after one step: the residual blocks' zero-initialised last BN scales are no longer 0
+        optimizer.zero_grad()
+        framework_losses(net, batch, preset("cpu").loss, "full").total.backward()
+        optimizer.step()
+    learnable = {name: p for name, p in net.named_parameters() if p.requires_grad}
+    assert learnable
+    dead = [name for name, p in learnable.items() if p.grad is None or float(p.grad.abs().sum()) == 0.0]
+    assert dead == []
+    if ifg == "pwc":
+        assert any(name.startswith("pose_net.ifg.") for name in learnable)
+
+
+def test_depth_stage_trains_only_the_depth_net():
+    cfg = tiny_model_config()
+    net = VOFramework(cfg).train()
+    b, n, h, w = 1, 3, cfg.height, cfg.width
+    batch = Batch(torch.rand(b, n, 3, h, w), torch.rand(b, n, 3, h, w), _K(b, h, w), torch.full((b,), 0.5))
+    framework_losses(net, batch, preset("cpu").loss, "depth").total.backward()
+    with_grad = {name.split(".")[0] for name, p in net.named_parameters() if p.grad is not None}
+    assert with_grad == {"depth_net"}
+
+
+# ------------------------------------------------------------------------------------------ bench
+
+
+def test_bench_model_cli_reports_flops_and_rates(tmp_path):
+    out = tmp_path / "bench.json"
+    result = CliRunner().invoke(build_app(), ["bench", "model", "--json", str(out), "--presets", "cpu",
+                                              "--seconds", "0", "--pose-batch", "2"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(out.read_text())
+    assert report["machine_gemm_gflops"] > 0
+    cpu = report["presets"]["cpu"]
+    assert set(cpu["params"]) == {"depth_net", "pose_net", "ifg", "tape"} and cpu["params"]["ifg"] == 0
+    assert cpu["pose_gflop_per_pair"] > 0 and cpu["pose_pairs_per_s"] > 0
+    assert cpu["achieved_gflops"] == pytest.approx(cpu["pose_gflop_per_pair"] * cpu["pose_pairs_per_s"])
+    assert cpu["train_forward_gflop_per_window"] > 10 * cpu["pose_gflop_per_pair"]
+    assert cpu["train_forward_windows_per_s"] > 0
+    bad = CliRunner().invoke(build_app(), ["bench", "model", "--json", str(out), "--presets", "nope"])
+    assert bad.exit_code == 2

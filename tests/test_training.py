@@ -1,0 +1,206 @@
+"""Training: configs and presets, the staged schedule, data windows, the trainer (logs, checkpoints, resume),
+``tgvo train``, and a short run on a synthetic drive whose losses fall and whose pose error drops."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from model.checkpoint import read_checkpoint
+from model.errors import InputError
+from model.inference import LearnedEstimator
+from model.synthetic import make_sequence
+from model.training.config import DataConfig, ModelConfig, OptimConfig, TrainConfig, preset
+from model.training.data import FrameStore, WindowSampler, open_training_sequences
+from model.training.schedule import StagedSchedule
+from model.training.trainer import CHECKPOINT_NAME, CONFIG_NAME, LOG_NAME, Trainer
+from services.cli import build_app
+from tests import plane_scene as ps
+from tests.test_networks import tiny_model_config
+
+
+def _log(path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def tiny_train_config(steps: int, h: int = 64, w: int = 160, **update) -> TrainConfig:
+    fields = dict(preset="test", model=tiny_model_config(h, w), steps=steps, depth_fraction=0.3, log_every=1,
+                  checkpoint_every=1000, data=DataConfig(batch_size=2))
+    return TrainConfig(**{**fields, **update})
+
+
+# ------------------------------------------------------------------------------------------ config, schedule
+
+
+def test_presets_validate_and_round_trip_through_json():
+    for name in ("paper", "cpu"):
+        cfg = preset(name)
+        assert TrainConfig.from_json(cfg.to_json()) == cfg
+    assert preset("cpu").model.ifg.kind == "dis"
+    with pytest.raises(InputError, match="unknown training preset"):
+        preset("gpu-huge")
+    with pytest.raises(ValueError, match="TAPE reads flow"):
+        ModelConfig(ablation="baseline", tape=True)
+    with pytest.raises(ValueError, match="multiples of 32"):
+        ModelConfig(height=100, width=320)
+    with pytest.raises(ValueError, match="extra"):
+        TrainConfig.model_validate({"steps": 3, "stpes": 4})
+
+
+def test_pose_consistency_weight_follows_the_paper():
+    loss = preset("paper").loss
+    assert (loss.smoothness, loss.left_right, loss.regularisation, loss.alpha) == (0.1, 0.4, 0.02, 0.85)
+    assert loss.pose_consistency_weight("f2fpe") == 1.0
+    assert loss.pose_consistency_weight("baseline+ifg") == 1.0
+    assert loss.pose_consistency_weight("baseline+ffg") == 10.0
+    assert loss.model_copy(update={"pose_consistency": 0.5}).pose_consistency_weight("f2fpe") == 0.5
+
+
+def test_staged_schedule_halves_every_fifth_of_a_stage():
+    s = StagedSchedule.from_fraction(1000, 0.2, 2e-4)
+    assert s.depth_steps == 200
+    assert (s.stage(0), s.stage(199), s.stage(200), s.stage(999)) == ("depth", "depth", "full", "full")
+    assert s.learning_rate(0) == 2e-4 and s.learning_rate(39) == 2e-4 and s.learning_rate(40) == 1e-4
+    assert s.learning_rate(199) == 2e-4 / 16
+    assert s.learning_rate(200) == 2e-4 and s.learning_rate(359) == 2e-4 and s.learning_rate(360) == 1e-4
+    assert s.learning_rate(999) == 2e-4 / 16
+    assert StagedSchedule.from_fraction(10, 0.0, 1e-3).stage(0) == "full"
+    ramp = StagedSchedule.from_fraction(100, 0.2, 1e-3, pc_warmup_fraction=0.25)  # 20 ramp steps from step 20
+    factors = [ramp.pose_consistency_factor(k) for k in (0, 19, 20, 29, 39, 40, 99)]
+    assert factors == [0.0, 0.0, 0.05, 0.5, 1.0, 1.0, 1.0]
+
+
+# ------------------------------------------------------------------------------------------ data
+
+
+def test_frame_store_resizes_caches_and_carries_ground_truth(tmp_path):
+    seq = ps.sequence(frames=5, width=200, height=80)
+    store = FrameStore.from_sequence(seq, 64, 160, cache_dir=tmp_path)
+    assert store.frames.shape == (5, 2, 64, 160, 3) and store.frames.dtype == np.uint8
+    assert store.calibration == seq.calibration.scaled_to(160, 64)
+    np.testing.assert_allclose(store.T_gt, seq.ground_truth.relative_motions())
+    assert len(list(tmp_path.glob("*.u8"))) == 1
+    reads = []
+    again = FrameStore.from_sequence(seq, 64, 160, cache_dir=tmp_path, on_frame=lambda: reads.append(1))
+    assert reads == []  # served from the memory-mapped cache
+    np.testing.assert_array_equal(np.asarray(again.frames), np.asarray(store.frames))
+
+
+def test_window_sampler_batches_and_augments_all_images_of_a_window_alike():
+    store = FrameStore.from_sequence(ps.sequence(frames=6, width=160, height=64), 64, 160)
+    sampler = WindowSampler([store], DataConfig(window=3, augment_prob=1.0), seed=1)
+    batch = sampler.sample(4)
+    assert batch.left.shape == (4, 3, 3, 64, 160) and batch.right.shape == batch.left.shape
+    assert batch.K.shape == (4, 3, 3) and batch.T_gt.shape == (4, 2, 4, 4)
+    assert float(batch.left.min()) >= 0 and float(batch.left.max()) <= 1
+    plain = WindowSampler([store], DataConfig(window=3, augment_prob=0.0), seed=1).sample(4)
+    ratio = (batch.left + 1e-3) / (plain.left + 1e-3)
+    assert not torch.allclose(batch.left, plain.left)
+    # the same draw for left and right images of a window: a stereo pair stays photometrically consistent
+    mean_ratio_left = ratio.mean(dim=(1, 3, 4))
+    mean_ratio_right = ((batch.right + 1e-3) / (plain.right + 1e-3)).mean(dim=(1, 3, 4))
+    torch.testing.assert_close(mean_ratio_left, mean_ratio_right, atol=0.05, rtol=0.05)
+    with pytest.raises(InputError, match="too short"):
+        WindowSampler([store], DataConfig(window=7))
+
+
+def test_synthetic_specs_open_through_make_sequence():
+    (seq,) = open_training_sequences(["synthetic:kitti-like:frames=3:seed=2:size=64x160"])
+    assert seq.length == 3 and (seq.calibration.width, seq.calibration.height) == (160, 64)
+    with pytest.raises(InputError, match="bad synthetic spec"):
+        open_training_sequences(["synthetic:kitti-like:frame=3"])
+
+
+# ------------------------------------------------------------------------------------------ trainer
+
+
+def test_trainer_logs_checkpoints_and_resumes(tmp_path):
+    seq = ps.sequence(frames=5, width=160, height=64)
+    cfg = tiny_train_config(steps=3, checkpoint_every=2)
+    out = tmp_path / "run"
+    result = Trainer(cfg, [seq], out, device="cpu").run()
+    assert (out / CONFIG_NAME).is_file() and result.checkpoint == out / CHECKPOINT_NAME
+    assert TrainConfig.from_json((out / CONFIG_NAME).read_text()) == cfg
+    log = _log(out / LOG_NAME)
+    assert [r["step"] for r in log] == [1, 2, 3] and log[0]["stage"] == "depth" and log[-1]["stage"] == "full"
+    assert {"total", "stereo", "pose", "flow", "pose_consistency", "tape_pose", "lr",
+            "translation_error_m", "rotation_error_deg"} <= set(log[-1])
+    payload = read_checkpoint(result.checkpoint)
+    assert payload["step"] == 3 and payload["optimizer"]["state"] and payload["rng"]["numpy_sampler"]
+    # resuming continues the step count, the log and the optimiser state
+    resumed = Trainer(preset("cpu"), [seq], out, device="cpu").run(resume=result.checkpoint, steps=5)
+    assert resumed.steps == 5 and read_checkpoint(resumed.checkpoint)["step"] == 5
+    assert [r["step"] for r in _log(out / LOG_NAME)] == [1, 2, 3, 4, 5]
+    assert TrainConfig.from_json((out / CONFIG_NAME).read_text()).preset == "test"  # the checkpoint's config
+
+
+def test_resume_reproduces_an_uninterrupted_run(tmp_path):
+    seq = ps.sequence(frames=5, width=160, height=64)
+    cfg = tiny_train_config(steps=4, depth_fraction=0.0)
+    full = Trainer(cfg, [seq], tmp_path / "full", device="cpu").run()
+    Trainer(cfg, [seq], tmp_path / "split", device="cpu").run(steps=2)
+    split = Trainer(cfg, [seq], tmp_path / "split", device="cpu").run(resume=tmp_path / "split" / CHECKPOINT_NAME,
+                                                                     steps=4)
+    a, b = read_checkpoint(full.checkpoint)["state_dict"], read_checkpoint(split.checkpoint)["state_dict"]
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], atol=1e-5, rtol=1e-4, msg=key)
+
+
+def test_train_cli_on_a_folder_sequence(tmp_path):
+    from model.data.folder import write_folder_sequence
+
+    data = write_folder_sequence(ps.sequence(frames=4, width=160, height=64), tmp_path / "plane")
+    out = tmp_path / "run"
+    runner = CliRunner()
+    result = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--steps", "1",
+                                         "--out", str(out), "--seed", "3", "--ablation", "baseline+ifg", "-q"])
+    assert result.exit_code == 0, result.output
+    assert (out / "last.ckpt").is_file() and (out / "config.json").is_file()
+    config = TrainConfig.from_json((out / "config.json").read_text())
+    assert (config.preset, config.seed, config.model.ablation, config.steps) == ("cpu", 3, "baseline+ifg", 1)
+    bad = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(tmp_path / "missing"),
+                                      "--out", str(out)])
+    assert bad.exit_code == 2 and "error:" in bad.output
+
+
+# ------------------------------------------------------------------------------------------ learning
+
+
+@pytest.mark.slow
+def test_short_training_lowers_losses_and_pose_error(tmp_path):
+    """~2 minutes on 2 cores: a tiny framework on a 40-frame synthetic drive at 64x192."""
+    torch.manual_seed(0)
+    seq = make_sequence("kitti-like", frames=40, seed=3, size=(64, 192), stops="none")
+    cfg = tiny_train_config(steps=TRAIN_STEPS, h=64, w=192, optim=OptimConfig(lr=1e-3, halvings=1),
+                            depth_fraction=0.25)
+    out = tmp_path / "run"
+    untrained = Trainer(cfg.model_copy(update={"steps": 1, "depth_fraction": 0.0}), [seq], tmp_path / "init",
+                        device="cpu")
+    untrained.run()
+    before = LearnedEstimator(tmp_path / "init" / CHECKPOINT_NAME, device="cpu", hold_stationary=False).estimate(seq)
+    Trainer(cfg, [seq], out, device="cpu").run()
+    log = _log(out / LOG_NAME)
+    depth_stage = [r for r in log if r["stage"] == "depth"]
+    full_stage = [r for r in log if r["stage"] == "full"]
+
+    def mean(rows, key):
+        return float(np.mean([r[key] for r in rows]))
+
+    assert mean(depth_stage[-5:], "stereo") < 0.9 * mean(depth_stage[:5], "stereo")
+    assert mean(full_stage[-10:], "total") < 0.9 * mean(full_stage[:10], "total")
+    assert mean(full_stage[-10:], "translation_error_m") < 0.5 * mean(full_stage[:5], "translation_error_m")
+
+    after = LearnedEstimator(out / CHECKPOINT_NAME, device="cpu", hold_stationary=False).estimate(seq)
+    gt = seq.ground_truth.relative_motions()
+
+    def step_error(result) -> float:
+        return float(np.mean(np.linalg.norm(result.trajectory.relative_motions()[:, :3, 3] - gt[:, :3, 3], axis=1)))
+
+    assert step_error(after) < 0.5 * step_error(before)
+
+
+TRAIN_STEPS = 120

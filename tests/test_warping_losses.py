@@ -1,0 +1,153 @@
+"""Differentiable warps and loss terms on images rendered analytically (a textured plane of known depth)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model.geometry import se3_inverse
+from model.losses import (disparity_regularisation, edge_aware_smoothness, left_right_consistency, masked_mean,
+                          photometric_error, pose_consistency, ssim)
+from model.training.config import LossConfig
+from model.training.objective import image_pyramid, scale_intrinsics, stereo_terms
+from model.warping import backproject, project, resize_flow, warp_by_disparity, warp_by_flow, warp_by_pose
+from tests import plane_scene as ps
+
+CALIB = ps.calibration(160, 96)
+
+
+def _t(image: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(image).permute(2, 0, 1)[None].float()
+
+
+def _depth(depth: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(depth)[None, None].float()
+
+
+K = torch.from_numpy(CALIB.K).float()[None]
+T_0_1 = ps.pose(ry=0.03, tz=0.6, tx=0.1)  # frame 1 -> frame 0: forward and a slight turn
+I0, D0 = ps.render(np.eye(4), CALIB)
+I1, D1 = ps.render(T_0_1, CALIB)
+
+
+def _pose_error(T_source_target: np.ndarray) -> float:
+    synthesised, valid = warp_by_pose(_t(I0), _depth(D1), torch.from_numpy(T_source_target).float()[None], K)
+    return float(masked_mean(photometric_error(synthesised, _t(I1)), valid))
+
+
+def test_ssim_of_an_image_with_itself_is_one():
+    image = _t(I0)
+    torch.testing.assert_close(ssim(image, image), torch.ones_like(image), atol=1e-5, rtol=0)
+    assert float(photometric_error(image, image).max()) < 1e-5
+    assert float(ssim(image, _t(I1)).mean()) < 0.9
+
+
+def test_backproject_then_project_is_the_identity():
+    points = backproject(_depth(D0), K)
+    pixels, in_front = project(points, K, *D0.shape)
+    u, v = np.meshgrid(np.arange(CALIB.width), np.arange(CALIB.height))
+    np.testing.assert_allclose(pixels[0, 0].numpy(), u, atol=1e-3)
+    np.testing.assert_allclose(pixels[0, 1].numpy(), v, atol=1e-3)
+    assert bool(in_front.all())
+    torch.testing.assert_close(points[0, 2].reshape(D0.shape), _depth(D0)[0, 0])
+
+
+def test_pose_warp_with_true_depth_and_pose_reconstructs_the_frame():
+    true_error = _pose_error(T_0_1)
+    identity_error = float(photometric_error(_t(I0), _t(I1)).mean())
+    assert true_error < 2e-3
+    assert identity_error > 30 * true_error
+    # perturbations of the pose by 0.5 degree or 10 cm are clearly visible
+    for perturbation in (ps.pose(ry=np.radians(0.5)), ps.pose(rx=np.radians(0.5)), ps.pose(tx=0.1)):
+        assert _pose_error(T_0_1 @ perturbation) > 10 * true_error
+    # the wrong direction (T_1_0 instead of T_0_1) is as bad as no motion
+    assert _pose_error(se3_inverse(T_0_1)) > 10 * true_error
+
+
+def test_pose_warp_is_differentiable_towards_the_true_pose():
+    from model.geometry_torch import pose_vector_to_matrix
+
+    vector = torch.tensor([[0.0, 0.03, 0.0, 0.1, 0.0, 0.5]], requires_grad=True)  # tz off by 0.1 m
+    synthesised, valid = warp_by_pose(_t(I0), _depth(D1), pose_vector_to_matrix(vector), K)
+    masked_mean(photometric_error(synthesised, _t(I1)), valid).backward()
+    assert vector.grad[0, 5] < 0  # increasing tz (towards the true 0.6 m) lowers the loss
+
+
+def test_stereo_warp_with_true_disparity_and_left_right_consistency():
+    right, _ = ps.render(ps.pose(tx=CALIB.baseline_m), CALIB)
+    disparity = torch.from_numpy(CALIB.disparity_from_depth(D0)).float()[None, None]
+    left_hat, valid = warp_by_disparity(_t(right), -disparity)
+    assert float(masked_mean(photometric_error(left_hat, _t(I0)), valid)) < 2e-3
+    wrong, valid_wrong = warp_by_disparity(_t(right), -1.2 * disparity)
+    assert float(masked_mean(photometric_error(wrong, _t(I0)), valid_wrong)) > 0.01
+    # consistent disparities (a constant map seen from both views) have zero left-right error
+    flat = torch.full((1, 1, 40, 60), 0.05)
+    assert float(left_right_consistency(flat, flat)) < 1e-7
+    assert float(left_right_consistency(flat, 1.5 * flat)) == pytest.approx(2 * 0.025, rel=1e-4)
+
+
+def test_flow_warp_with_the_true_flow():
+    points = backproject(_depth(D1), K)
+    T = torch.from_numpy(T_0_1).float()
+    pixels, _ = project(T[:3, :3] @ points + T[:3, 3:], K, *D1.shape)
+    u, v = np.meshgrid(np.arange(CALIB.width), np.arange(CALIB.height))
+    flow_1_to_0 = pixels - torch.from_numpy(np.stack([u, v]))[None].float()  # frame 1 pixel -> frame 0 pixel
+    synthesised = warp_by_flow(_t(I0), flow_1_to_0)  # I_1(x) = I_0(x + F_{1->0}(x))
+    assert float(photometric_error(synthesised, _t(I1))[..., 4:-4, 4:-4].mean()) < 2e-3
+    assert float(photometric_error(warp_by_flow(_t(I0), 0 * flow_1_to_0), _t(I1)).mean()) > 0.03
+    half = resize_flow(flow_1_to_0, (48, 80))
+    torch.testing.assert_close(half[0, :, 10, 20], flow_1_to_0[0, :, 20:22, 40:42].mean(dim=(1, 2)) / 2,
+                               atol=0.05, rtol=0.05)
+
+
+def test_smoothness_regularisation_and_pose_consistency_terms():
+    image = _t(I0)
+    flat = torch.full((1, 1, CALIB.height, CALIB.width), 0.1)
+    noisy = flat * (1 + 0.3 * torch.rand_like(flat))
+    assert float(edge_aware_smoothness(flat, image)) < 1e-7
+    assert float(edge_aware_smoothness(noisy, image)) > 0.05
+    # scaling the disparity does not lower the (mean-normalised) smoothness
+    assert float(edge_aware_smoothness(0.1 * noisy, image)) == pytest.approx(float(edge_aware_smoothness(noisy, image)),
+                                                                              rel=1e-4)
+    assert float(disparity_regularisation(flat)) == pytest.approx(0.1)
+    a = torch.zeros(2, 3, 6)
+    b = torch.zeros(2, 3, 6)
+    b[0, 1, 5] = 0.6  # one pose of one window is 0.6 m off
+    b[1, :, 0] = 0.01  # every pose of the other window is 0.01 rad off
+    assert float(pose_consistency(a, b)) == pytest.approx((0.6 + 0.03) / 2)
+
+
+def test_stereo_terms_small_for_true_depth_large_for_wrong_depth():
+    right, _ = ps.render(ps.pose(tx=CALIB.baseline_m), CALIB)
+    left_t, right_t = _t(I0), _t(right)
+    true_disp_left = torch.from_numpy(CALIB.disparity_from_depth(D0) / CALIB.width).float()[None, None]
+    _, D_right = ps.render(ps.pose(tx=CALIB.baseline_m), CALIB)
+    true_disp_right = torch.from_numpy(CALIB.disparity_from_depth(D_right) / CALIB.width).float()[None, None]
+    disp = torch.cat([true_disp_left, true_disp_right], 1)
+    pyramid_l, pyramid_r = image_pyramid(left_t, 4), image_pyramid(right_t, 4)
+    disps = [torch.nn.functional.avg_pool2d(disp, 2**s) if s else disp for s in range(4)]
+    cfg = LossConfig()
+    good = stereo_terms(disps, pyramid_l, pyramid_r, cfg)
+    bad = stereo_terms([0.7 * d for d in disps], pyramid_l, pyramid_r, cfg)
+    assert float(good["stereo"]) < 0.03
+    assert float(bad["stereo"]) > 2 * float(good["stereo"])
+    assert float(good["left_right"]) < 1e-3
+
+
+def test_scaled_intrinsics_follow_the_calibration_convention():
+    half = scale_intrinsics(K, 0.5)[0].numpy()
+    np.testing.assert_allclose(half, CALIB.scaled_to(CALIB.width // 2, CALIB.height // 2).K, rtol=1e-6)
+
+
+def test_automask_ignores_pixels_the_unwarped_source_explains():
+    from model.training.objective import synthesis_error
+
+    moved = torch.roll(_t(I0), shifts=3, dims=3)  # a wrong synthesis of a frame that did not move
+    plain, masked = LossConfig(), LossConfig(automask=True)
+    assert float(synthesis_error(moved, _t(I0), _t(I0), plain)) > 0.02
+    assert float(synthesis_error(moved, _t(I0), _t(I0), masked)) == 0.0  # stationary: nothing to learn from
+    # where the camera did move, the synthesis that explains it keeps its pixels
+    good, _ = warp_by_pose(_t(I0), _depth(D1), torch.from_numpy(T_0_1).float()[None], K)
+    assert float(synthesis_error(good, _t(I1), _t(I0), masked)) == pytest.approx(
+        float(synthesis_error(good, _t(I1), _t(I0), plain)), rel=0.5)
