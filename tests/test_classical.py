@@ -289,7 +289,7 @@ def test_bench_classical_cli(tmp_path):
     from services.cli import build_app
 
     out = tmp_path / "bench.json"
-    args = ["bench", "classical", "--json", str(out), "--frames", "6", "--size", "310x94", "--seed", "3",
+    args = ["bench", "classical", "--json", str(out), "--frames", "6", "--size", "94x310", "--seed", "3",
             "--cache-dir", str(tmp_path / "cache"), "--no-progress", "--accuracy", "--accuracy-seeds", "4",
             "--accuracy-frames", "8", "--accuracy-size", "310x94"]
     result = CliRunner().invoke(build_app(), args)

@@ -69,16 +69,10 @@ def _run_with_bar(estimator, sequence, desc: str, show_progress: bool):
 
 
 def _parse_size(text: str | None) -> tuple[int, int] | None:
-    """``"WxH"`` -> ``(H, W)``; None stays None."""
-    if not text:
-        return None
-    from model.errors import InputError
+    """``"HxW"`` -> ``(H, W)``; None stays None."""
+    from model.camera import parse_image_size
 
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise InputError(f"--size must look like 1241x376 (width x height), got {text!r}", code="bad_option") from None
-    return h, w
+    return parse_image_size(text) if text else None
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
@@ -88,7 +82,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     def bench_classical(
         json_out: Path = typer.Option(..., "--json", help="write the results here (JSON)"),
         frames: int = typer.Option(100, "--frames", min=2, help="stereo pairs in the speed run"),
-        size: Optional[str] = typer.Option(None, "--size", help="WxH of the speed run (default: preset size)"),
+        size: Optional[str] = typer.Option(None, "--size", help="HxW of the speed run (default: preset size)"),
         preset: str = typer.Option("kitti-like", "--preset", help="synthetic preset"),
         seed: int = typer.Option(100, "--seed", help="synthetic seed of the speed run"),
         threads: int = typer.Option(2, "--threads", min=1, help="OpenCV threads (cv2.setNumThreads)"),
@@ -97,7 +91,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                                       help="also score the evaluation sequences (renders them once: slow)"),
         accuracy_seeds: str = typer.Option("1,2,3", "--accuracy-seeds", help="comma-separated seeds"),
         accuracy_frames: int = typer.Option(600, "--accuracy-frames", min=2, help="frames per evaluation sequence"),
-        accuracy_size: Optional[str] = typer.Option(None, "--accuracy-size", help="WxH (default: preset size)"),
+        accuracy_size: Optional[str] = typer.Option(None, "--accuracy-size", help="HxW (default: preset size)"),
         progress: bool = typer.Option(True, "--progress/--no-progress", help="show progress bars"),
     ) -> None:
         """Pairs per second at full kitti-like size and, with --accuracy, t_err / r_err without alignment."""

@@ -23,6 +23,7 @@ from typing import Optional
 
 import typer
 
+from model.camera import parse_image_size
 from model.errors import InputError
 
 USAGE_ERROR = 2
@@ -35,13 +36,7 @@ def _fail(message: str) -> None:
 
 def parse_size(text: str | None) -> tuple[int, int] | None:
     """``"HxW"`` (e.g. ``256x512``) -> ``(H, W)``; None or empty stays None."""
-    if not text:
-        return None
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise InputError(f"--size must look like 256x512 (height x width), got {text!r}", code="bad_option") from None
-    return h, w
+    return parse_image_size(text) if text else None
 
 
 def _default_workers(frames: int) -> int:
