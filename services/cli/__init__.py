@@ -12,7 +12,13 @@ import importlib
 import typer
 
 COMMAND_MODULES = [
-    "services.cli.eval_cmd",
+    "services.cli.service_cmd",  # serve, submit, status, fetch, cancel, token, demo; bench service
+    "services.cli.run_cmd",  # run
+    "services.cli.eval_cmd",  # eval
+    "services.cli.synth_cmd",  # synth; bench synth
+    "services.cli.mcap_cmd",  # inspect; bench ingest
+    "services.cli.classical_cmd",  # bench classical
+    "services.cli.train_cmd",  # train; bench model
 ]
 
 
@@ -23,13 +29,7 @@ def build_app() -> typer.Typer:
     bench = typer.Typer(help="Benchmarks: accuracy, speed and service figures as JSON.", no_args_is_help=True)
     app.add_typer(bench, name="bench")
     for module_name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(module_name)
-        except ModuleNotFoundError as exc:
-            if exc.name != module_name:
-                raise
-            continue
-        module.register(app, bench)
+        importlib.import_module(module_name).register(app, bench)
     return app
 
 

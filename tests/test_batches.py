@@ -1,0 +1,90 @@
+"""Batches: many inputs, one params; counted per status and tabulated, on real worker processes."""
+
+from __future__ import annotations
+
+import json
+import time
+
+from services.store import JobStore
+from tests.service_helpers import wait_job
+from tests.service_inputs import folder_sequence, sequence_zip
+
+SMALL = {"estimator": "classical", "outputs": {"mcap": False, "html": False, "plots": False}}
+
+
+def _wait_batch(client, batch_id: str, timeout: float = 150.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        batch = client.get(f"/v1/batches/{batch_id}").json()
+        if batch["finished"]:
+            return batch
+        assert time.monotonic() < deadline, f"batch unfinished after {timeout} s: {batch['counts']}"
+        time.sleep(0.1)
+
+
+def test_a_batch_of_20_small_jobs_on_two_worker_processes(api, isolated_settings, worker_processes):
+    settings = isolated_settings
+    folders = [folder_sequence(settings.input_roots[0] / f"seq{i}", frames=4, seed=i) for i in range(4)]
+    uris = [str(folders[i % 4]) for i in range(20)]
+    factory = type(api)(settings)
+    try:
+        client = factory.client()
+        worker_processes.start(settings, concurrency=2, pool="prefork")
+        response = client.post("/v1/batches", json={"input_uris": uris, "params": SMALL})
+        assert response.status_code == 202, response.text
+        batch = response.json()
+        assert response.headers["location"] == f"/v1/batches/{batch['id']}"
+        assert len(batch["job_ids"]) == 20 == len(set(batch["job_ids"]))
+        assert sum(batch["counts"].values()) == 20
+        final = _wait_batch(client, batch["id"])
+        assert final["counts"] == {"queued": 0, "running": 0, "succeeded": 20, "failed": 0, "cancelled": 0}
+        assert [row["job_id"] for row in final["jobs"]] == batch["job_ids"]
+        for row, uri in zip(final["jobs"], uris):
+            assert row["input"] == uri and row["frames"] == 4
+            assert row["ate_rmse_m"] is not None and row["ate_rmse_m"] < 0.1
+            assert row["gt_path_length_m"] > 0 and row["processing_s"] > 0
+        listed = client.get("/v1/jobs", params={"batch_id": batch["id"], "limit": 100}).json()
+        assert listed["total"] == 20 and {j["batch_id"] for j in listed["items"]} == {batch["id"]}
+        store = JobStore(settings)
+        records = [store.get(job_id) for job_id in batch["job_ids"]]
+        assert all(r.attempts == 1 for r in records)  # every job ran exactly once
+        assert len({r.worker for r in records}) == 2  # ... spread over both worker processes
+        assert store.queue_depth() == 0
+    finally:
+        factory.close()
+
+
+def test_a_batch_of_uploads_and_its_idempotent_replay(api, thread_worker, tmp_path):
+    client = api.client(tenant="batch-uploader")
+    archives = [sequence_zip(tmp_path, frames=4, seed=s) for s in (1, 2)]
+
+    def post(key: str):
+        files = [("file", (a.name, a.read_bytes(), "application/zip")) for a in archives]
+        return client.post("/v1/batches", files=files, data={"params": json.dumps(SMALL)},
+                           headers={"Idempotency-Key": key})
+
+    first = post("batch-1")
+    assert first.status_code == 202, first.text
+    batch = first.json()
+    assert [row["input"] for row in batch["jobs"]] == [a.name for a in archives]
+    replay = post("batch-1")
+    assert replay.status_code == 202 and replay.json()["id"] == batch["id"]
+    for job_id in batch["job_ids"]:
+        assert wait_job(client, job_id)["status"] == "succeeded"
+    final = client.get(f"/v1/batches/{batch['id']}").json()
+    assert final["finished"] and final["counts"]["succeeded"] == 2
+    assert client.get("/v1/jobs").json()["total"] == 2  # the replay created nothing
+
+
+def test_a_batch_is_all_or_nothing(api, input_root, tmp_path):
+    client = api.client(tenant="batch-checker")
+    inside = folder_sequence(input_root / "batch-inside", frames=2)
+    outside = folder_sequence(tmp_path / "outside", frames=2)
+    refused = client.post("/v1/batches", json={"input_uris": [str(inside), str(outside)], "params": SMALL})
+    assert refused.status_code == 403
+    assert client.post("/v1/batches", json={"input_uris": [], "params": SMALL}).status_code == 422
+    assert client.post("/v1/batches", json={"input_uris": [str(inside)], "params": {"stride": -1}}).status_code == 422
+    assert client.get("/v1/jobs").json()["total"] == 0  # nothing half-created
+    other = api.client(tenant="batch-outsider")
+    created = client.post("/v1/batches", json={"input_uris": [str(inside)], "params": SMALL}).json()
+    assert other.get(f"/v1/batches/{created['id']}").status_code == 404
