@@ -268,7 +268,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     @app.command("demo")
     def demo(
         out: Path = typer.Option(Path("tgvo-demo"), "--out", help="folder for the sequence and the results"),
-        frames: int = typer.Option(220, min=2, help="frames to render (10 Hz; 220 is about 120 m)"),
+        frames: int = typer.Option(320, min=2, help="frames to render (10 Hz; 320 frames drive 100-200 m, depending on the stops)"),
         size: str = typer.Option("188x620", help="image size HxW (the kitti-like preset, scaled)"),
         seed: int = typer.Option(1, help="world seed"),
         estimator: str = typer.Option(None, help="classical, learned or both (default: both when a learned "
