@@ -17,7 +17,7 @@ def _upload(client, name, content: bytes, params=None, **kwargs):
     return client.post("/v1/jobs", files={"file": (name, content, "application/octet-stream")}, data=data, **kwargs)
 
 
-def _error(response, status: int, code: str | None = None) -> str:
+def _assert_error(response, status: int, code: str | None = None) -> str:
     assert response.status_code == status, (response.status_code, response.text)
     body = response.json()
     assert set(body) == {"error"} and set(body["error"]) == {"code", "message"}
@@ -32,34 +32,34 @@ def client(api):
 
 
 def test_a_file_named_mcap_that_is_not_an_mcap_is_422(client):
-    message = _error(_upload(client, "drive.mcap", b"PK\x03\x04 this is a zip, not a log" * 20), 422, "not_mcap")
+    message = _assert_error(_upload(client, "drive.mcap", b"PK\x03\x04 this is a zip, not a log" * 20), 422, "not_mcap")
     assert "drive.mcap" in message and "MCAP" in message
-    _error(_upload(client, "seq.zip", b"\x89MCAP0\r\n" + b"\0" * 100), 422, "not_an_archive")
-    _error(_upload(client, "seq.tar.gz", b"plain text"), 422, "not_an_archive")
-    _error(_upload(client, "empty.mcap", b""), 422, "empty_input")
+    _assert_error(_upload(client, "seq.zip", b"\x89MCAP0\r\n" + b"\0" * 100), 422, "not_an_archive")
+    _assert_error(_upload(client, "seq.tar.gz", b"plain text"), 422, "not_an_archive")
+    _assert_error(_upload(client, "empty.mcap", b""), 422, "empty_input")
 
 
 def test_unsupported_file_types_and_bodies(client):
-    _error(_upload(client, "notes.txt", b"hello"), 415, "unsupported_input")
-    _error(client.post("/v1/jobs", content=b"raw bytes", headers={"content-type": "application/octet-stream"}), 415)
-    _error(client.post("/v1/jobs", data={"params": "{}"}, files={"other": ("x.mcap", b"x", "a/b")}), 422)
-    _error(client.post("/v1/jobs", files={"params": (None, "{}")}), 422, "missing_file")
+    _assert_error(_upload(client, "notes.txt", b"hello"), 415, "unsupported_input")
+    _assert_error(client.post("/v1/jobs", content=b"raw bytes", headers={"content-type": "application/octet-stream"}), 415)
+    _assert_error(client.post("/v1/jobs", data={"params": "{}"}, files={"other": ("x.mcap", b"x", "a/b")}), 422)
+    _assert_error(client.post("/v1/jobs", files={"params": (None, "{}")}), 422, "missing_file")
     boundary = "XyZ"
     broken = f"--{boundary}\r\nContent-Disposition: form-data; name=\"file\"; filename=\"a.mcap\"\r\n\r\n\x89MCAP0"
-    _error(client.post("/v1/jobs", content=broken.encode(),
+    _assert_error(client.post("/v1/jobs", content=broken.encode(),
                        headers={"content-type": f"multipart/form-data; boundary={boundary}"}), 400, "bad_request")
-    _error(client.post("/v1/jobs", content=b"{not json", headers={"content-type": "application/json"}), 422)
+    _assert_error(client.post("/v1/jobs", content=b"{not json", headers={"content-type": "application/json"}), 422)
 
 
 def test_malformed_params_are_422_naming_the_field(client, tmp_path):
     log = sequence_mcap(tmp_path / "ok.mcap", frames=4).read_bytes()
-    assert "JSON" in _error(_upload(client, "ok.mcap", log, "{estimator: classical"), 422, "invalid_params")
-    assert "bogus" in _error(_upload(client, "ok.mcap", log, {"bogus": 1}), 422, "invalid_params")
-    assert "params.stride" in _error(_upload(client, "ok.mcap", log, {"stride": 0}), 422, "invalid_params")
-    assert "end_s" in _error(_upload(client, "ok.mcap", log, {"start_s": 5, "end_s": 2}), 422, "invalid_params")
-    _error(_upload(client, "ok.mcap", log, "[1, 2]"), 422, "invalid_params")
-    _error(client.post("/v1/jobs", json={"input_uri": "/x", "params": {"estimator": "magic"}}), 422)
-    _error(client.post("/v1/jobs", json={"input_uri": "/x", "surprise": True}), 422)
+    assert "JSON" in _assert_error(_upload(client, "ok.mcap", log, "{estimator: classical"), 422, "invalid_params")
+    assert "bogus" in _assert_error(_upload(client, "ok.mcap", log, {"bogus": 1}), 422, "invalid_params")
+    assert "params.stride" in _assert_error(_upload(client, "ok.mcap", log, {"stride": 0}), 422, "invalid_params")
+    assert "end_s" in _assert_error(_upload(client, "ok.mcap", log, {"start_s": 5, "end_s": 2}), 422, "invalid_params")
+    _assert_error(_upload(client, "ok.mcap", log, "[1, 2]"), 422, "invalid_params")
+    _assert_error(client.post("/v1/jobs", json={"input_uri": "/x", "params": {"estimator": "magic"}}), 422)
+    _assert_error(client.post("/v1/jobs", json={"input_uri": "/x", "surprise": True}), 422)
     # nothing of the refused uploads was kept
     assert client.get("/v1/jobs").json()["total"] == 0
 
@@ -67,7 +67,7 @@ def test_malformed_params_are_422_naming_the_field(client, tmp_path):
 def test_oversize_uploads_are_413_by_header_and_while_streaming(api):
     client = api.client(tenant="big-sender", max_upload_bytes=4096)
     payload = b"\x89MCAP0\r\n" + os.urandom(100_000)
-    _error(_upload(client, "big.mcap", payload), 413, "payload_too_large")
+    _assert_error(_upload(client, "big.mcap", payload), 413, "payload_too_large")
 
     boundary = "bOuNdArY"
 
@@ -80,7 +80,7 @@ def test_oversize_uploads_are_413_by_header_and_while_streaming(api):
 
     response = client.post("/v1/jobs", content=chunked_body(),
                            headers={"content-type": f"multipart/form-data; boundary={boundary}"})
-    _error(response, 413, "payload_too_large")
+    _assert_error(response, 413, "payload_too_large")
     uploads = api.settings.resolved_data_dir / "uploads"
     assert not uploads.exists() or not any(uploads.iterdir()), "partial uploads are deleted"
     small = client.post("/v1/jobs", files={"file": ("small.mcap", payload[:2000], "application/octet-stream")})
@@ -89,20 +89,20 @@ def test_oversize_uploads_are_413_by_header_and_while_streaming(api):
 
 def test_input_uri_outside_the_roots_is_403(client, input_root, tmp_path):
     outside = folder_sequence(tmp_path / "outside", frames=2)
-    _error(client.post("/v1/jobs", json={"input_uri": str(outside)}), 403, "input_uri_forbidden")
-    _error(client.post("/v1/jobs", json={"input_uri": outside.as_uri()}), 403, "input_uri_forbidden")
+    _assert_error(client.post("/v1/jobs", json={"input_uri": str(outside)}), 403, "input_uri_forbidden")
+    _assert_error(client.post("/v1/jobs", json={"input_uri": outside.as_uri()}), 403, "input_uri_forbidden")
     sneaky = f"{input_root}/../../{outside.relative_to(outside.anchor)}"
-    _error(client.post("/v1/jobs", json={"input_uri": sneaky}), 403, "input_uri_forbidden")
+    _assert_error(client.post("/v1/jobs", json={"input_uri": sneaky}), 403, "input_uri_forbidden")
     link = input_root / "link-to-outside"
     if not link.exists():
         link.symlink_to(outside)
-    _error(client.post("/v1/jobs", json={"input_uri": str(link)}), 403, "input_uri_forbidden")
-    _error(client.post("/v1/jobs", json={"input_uri": "/etc/passwd"}), 403, "input_uri_forbidden")
-    _error(client.post("/v1/jobs", json={"input_uri": "s3://bucket/log.mcap"}), 422, "invalid_input_uri")
-    _error(client.post("/v1/jobs", json={"input_uri": "relative/path"}), 422, "invalid_input_uri")
-    _error(client.post("/v1/jobs", json={"input_uri": str(input_root / "missing.mcap")}), 422, "input_not_found")
+    _assert_error(client.post("/v1/jobs", json={"input_uri": str(link)}), 403, "input_uri_forbidden")
+    _assert_error(client.post("/v1/jobs", json={"input_uri": "/etc/passwd"}), 403, "input_uri_forbidden")
+    _assert_error(client.post("/v1/jobs", json={"input_uri": "s3://bucket/log.mcap"}), 422, "invalid_input_uri")
+    _assert_error(client.post("/v1/jobs", json={"input_uri": "relative/path"}), 422, "invalid_input_uri")
+    _assert_error(client.post("/v1/jobs", json={"input_uri": str(input_root / "missing.mcap")}), 422, "input_not_found")
     (input_root / "notes.txt").write_text("hi")
-    _error(client.post("/v1/jobs", json={"input_uri": str(input_root / "notes.txt")}), 415, "unsupported_input")
+    _assert_error(client.post("/v1/jobs", json={"input_uri": str(input_root / "notes.txt")}), 415, "unsupported_input")
 
 
 def test_unknown_jobs_and_batches_are_404(client):
@@ -110,9 +110,9 @@ def test_unknown_jobs_and_batches_are_404(client):
                  "/v1/jobs/0123456789abcdef0123456789abcdef/artifacts",
                  "/v1/jobs/0123456789abcdef0123456789abcdef/artifacts/report.json",
                  "/v1/batches/0123456789abcdef0123456789abcdef", "/v1/nothing-here"):
-        _error(client.get(path), 404)
-    _error(client.post("/v1/jobs/0123456789abcdef0123456789abcdef/cancel"), 404, "not_found")
-    _error(client.delete("/v1/jobs"), 405)
+        _assert_error(client.get(path), 404)
+    _assert_error(client.post("/v1/jobs/0123456789abcdef0123456789abcdef/cancel"), 404, "not_found")
+    _assert_error(client.delete("/v1/jobs"), 405)
 
 
 def test_hostile_or_broken_inputs_fail_the_job_with_a_reason(client, thread_worker, service_settings, tmp_path):

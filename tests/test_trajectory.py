@@ -95,7 +95,7 @@ def _good_lines(n: int = 5) -> list[str]:
     return [_kitti_line(T) for T in _trajectory(n).T_world_cam]
 
 
-def _expect_error(path: Path, line_no: int, fragment: str, reader=read_kitti) -> None:
+def _assert_input_error(path: Path, line_no: int, fragment: str, reader=read_kitti) -> None:
     with pytest.raises(InputError) as info:
         reader(path)
     message = str(info.value)
@@ -108,7 +108,7 @@ def test_wrong_column_count_names_file_and_line(tmp_path: Path):
     lines[2] = " ".join(lines[2].split()[:11])
     path = tmp_path / "cols.txt"
     path.write_text("\n".join(lines) + "\n")
-    _expect_error(path, 3, "found 11")
+    _assert_input_error(path, 3, "found 11")
 
 
 def test_non_numeric_value_names_file_and_line(tmp_path: Path):
@@ -118,7 +118,7 @@ def test_non_numeric_value_names_file_and_line(tmp_path: Path):
     lines[3] = " ".join(parts)
     path = tmp_path / "nan.txt"
     path.write_text("\n".join(lines) + "\n")
-    _expect_error(path, 4, "non-numeric")
+    _assert_input_error(path, 4, "non-numeric")
 
 
 def test_non_rotation_names_file_and_line(tmp_path: Path):
@@ -128,7 +128,7 @@ def test_non_rotation_names_file_and_line(tmp_path: Path):
     lines[1] = _kitti_line(T)
     path = tmp_path / "rot.txt"
     path.write_text("\n".join(lines) + "\n")
-    _expect_error(path, 2, "not a rotation")
+    _assert_input_error(path, 2, "not a rotation")
 
 
 def test_non_increasing_index_names_file_and_line(tmp_path: Path):
@@ -136,15 +136,15 @@ def test_non_increasing_index_names_file_and_line(tmp_path: Path):
     lines = [_kitti_line(Ts[0], 0), _kitti_line(Ts[1], 5), _kitti_line(Ts[2], 5), _kitti_line(Ts[3], 9)]
     path = tmp_path / "idx.txt"
     path.write_text("\n".join(lines) + "\n")
-    _expect_error(path, 3, "does not increase")
+    _assert_input_error(path, 3, "does not increase")
 
 
 def test_tum_errors_name_file_and_line(tmp_path: Path):
     path = tmp_path / "bad.tum"
     path.write_text("# t x y z qx qy qz qw\n0.0 0 0 0 0 0 0 1\n0.1 1 0 0 0 0 0.5 0.5\n")
-    _expect_error(path, 3, "unit length", reader=read_tum)
+    _assert_input_error(path, 3, "unit length", reader=read_tum)
     path.write_text("0.0 0 0 0 0 0 0 1\n0.0 1 0 0 0 0 0 1\n")
-    _expect_error(path, 2, "timestamp does not increase", reader=read_tum)
+    _assert_input_error(path, 2, "timestamp does not increase", reader=read_tum)
 
 
 def test_missing_and_empty_files_are_input_errors(tmp_path: Path):
