@@ -102,6 +102,36 @@ class Trajectory:
         return Trajectory(self.T_world_cam[pos], self.timestamps_s[pos], frame_indices)
 
 
+
+def match_frames_by_time(reference: Trajectory, trajectory: Trajectory, tolerance_s: float = 0.01) -> Trajectory:
+    """``trajectory`` re-keyed to ``reference``'s frame indices by nearest timestamp.
+
+    For formats without frame indices (TUM): each pose takes the index of the reference frame whose stamp is
+    closest, within ``tolerance_s`` seconds. Raises InputError naming the first pose with no such frame, or
+    two poses that fall on the same reference frame.
+    """
+    ref_t = reference.timestamps_s
+    order = np.argsort(ref_t)
+    pos = np.clip(np.searchsorted(ref_t[order], trajectory.timestamps_s), 1, len(ref_t) - 1) if len(ref_t) > 1 \
+        else np.zeros(len(trajectory), dtype=np.int64)
+    if len(ref_t) > 1:
+        left, right = order[pos - 1], order[pos]
+        nearest = np.where(np.abs(ref_t[left] - trajectory.timestamps_s) <= np.abs(ref_t[right] - trajectory.timestamps_s),
+                           left, right)
+    else:
+        nearest = order[pos]
+    gap = np.abs(ref_t[nearest] - trajectory.timestamps_s)
+    if np.any(gap > tolerance_s):
+        bad = int(np.argmax(gap > tolerance_s))
+        raise InputError(f"pose {bad} at t={trajectory.timestamps_s[bad]:.6f} s has no ground-truth frame within "
+                         f"{tolerance_s} s", code="bad_trajectory")
+    indices = reference.frame_indices[nearest]
+    if np.any(np.diff(indices) <= 0):
+        bad = int(np.argmax(np.diff(indices) <= 0)) + 1
+        raise InputError(f"poses {bad - 1} and {bad} match the same or an earlier ground-truth frame "
+                         f"(index {indices[bad]})", code="bad_trajectory")
+    return Trajectory(trajectory.T_world_cam, trajectory.timestamps_s, indices)
+
 # ----------------------------------------------------------------------------------------------------- files
 
 

@@ -178,3 +178,19 @@ def test_select_path_length_and_index_checks():
         traj.select([3])
     with pytest.raises(InputError):
         Trajectory.from_poses(T, frame_indices=[0, 2, 2, 6, 8])
+
+
+def test_tum_prediction_that_skips_frames_is_matched_to_ground_truth_by_time(tmp_path: Path):
+    from model.trajectory import match_frames_by_time, write_tum
+
+    gt = _trajectory(12)
+    kept = np.array([0, 1, 2, 5, 6, 11])
+    pred = gt.select(gt.frame_indices[kept])
+    path = tmp_path / "pred.tum"
+    write_tum(pred, path)
+    matched = match_frames_by_time(gt, read_tum(path))
+    assert matched.frame_indices.tolist() == gt.frame_indices[kept].tolist()
+    assert np.allclose(matched.T_world_cam, pred.T_world_cam, atol=1e-8)
+    late = Trajectory(pred.T_world_cam[:1], pred.timestamps_s[:1] + 100.0, [0])
+    with pytest.raises(InputError, match="no ground-truth frame"):
+        match_frames_by_time(gt, late)

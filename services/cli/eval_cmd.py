@@ -89,7 +89,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         from tqdm import tqdm
 
         from model.evaluation import evaluate
-        from model.trajectory import FORMATS, read_trajectory
+        from model.trajectory import FORMATS, guess_format, match_frames_by_time, read_trajectory
 
         try:
             if align not in ALIGNMENT_MODES:
@@ -102,6 +102,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             for label, path in tqdm(list(zip(labels, pred)), desc="evaluating", unit="file",
                                     disable=len(pred) < 2, file=sys.stderr):
                 trajectory = read_trajectory(path, fmt)
+                if (fmt or guess_format(path)) == "tum":  # TUM has no frame indices: match stamps to GT
+                    trajectory = match_frames_by_time(ground_truth, trajectory)
                 try:
                     reports[label] = evaluate(ground_truth, trajectory, align, name=label)
                 except InputError as exc:
