@@ -44,11 +44,6 @@ def atomic_write_text(path: str | os.PathLike, text: str) -> None:
     atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def atomic_copy(src: str | os.PathLike, dst: str | os.PathLike) -> None:
-    """Copy ``src`` to ``dst`` so that ``dst`` appears complete or not at all."""
-    atomic_write_bytes(dst, Path(src).read_bytes())
-
-
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike) -> Iterator[Path]:
     """Give a temporary sibling path to write ``path`` through (for writers that want a file name).
