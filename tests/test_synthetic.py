@@ -18,7 +18,7 @@ from model.geometry import rotation_angle, se3_inverse
 from model.synthetic import (PRESETS, make_scenario, make_sequence, make_world, preset_calibration,
                              render_frame)
 from model.synthetic.photometric import parse_lighting
-from model.synthetic.texture import MipTexture, box, fourier_noise, pulse, squash
+from model.synthetic.texture import Footprint, MipTexture, bands, box, fourier_noise, pulse, squash
 from model.synthetic.writers import (depth_to_png16, encode_png, flow_to_png16, read_depth_png, read_flow_png,
                                      write_scenario)
 from model.trajectory import read_kitti
@@ -382,6 +382,35 @@ def test_filtered_patterns_equal_brute_force_box_filtering():
     np.testing.assert_allclose(box(x, -3.0, 4.0, f), np.mean((samples >= -3) & (samples < 4), axis=1), atol=2e-3)
     # far away (huge footprint) a pattern averages to its duty cycle
     assert pulse(np.float32(3.3), 0.24, 0.012, np.float32(50.0)) == pytest.approx(0.05, abs=0.01)
+
+
+def test_fast_paths_agree_with_the_plain_definitions():
+    """The renderer's shortcuts give the plain answers: prepared footprints, adjacent bands from cumulative
+    coverage, and road coordinates searched only near each piece (for points within the reach)."""
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-3, 12, 3000).astype(np.float32)
+    f = rng.uniform(0.01, 4.0, 3000).astype(np.float32)  # float32 rounding: ~ulp(x) / f
+    fp = Footprint(f)
+    np.testing.assert_allclose(pulse(x, 0.6, 0.2, fp), pulse(x, 0.6, 0.2, f), atol=1e-5)
+    np.testing.assert_allclose(box(x, -1.0, 5.5, fp), box(x, -1.0, 5.5, f), atol=1e-6)
+    edges = (-1.0, 5.5, 5.65, 9.0)
+    *inside, rest = bands(x, edges, fp)
+    for (lo, hi), got in zip(zip(edges[:-1], edges[1:]), inside):
+        np.testing.assert_allclose(got, box(x, lo, hi, f), atol=2e-4)
+    np.testing.assert_allclose(rest, 1.0 - box(x, edges[0], edges[-1], f), atol=2e-4)
+    assert np.all(rest >= 0) and rest.max() == pytest.approx(1.0)
+    road = make_world("kitti-like", 3, 400.0).road
+    pieces = list(range(len(road.pieces)))
+    s_line, _, _, _ = road.sample(2.0)
+    px, pz, _ = road.offset_point(np.repeat(s_line, 5), np.tile([-70.0, -20.0, 0.0, 9.0, 45.0], len(s_line)))
+    px, pz = px.astype(np.float32) - 100.0, pz.astype(np.float32) - 50.0
+    s_all, d_all = road.road_coordinates(px, pz, pieces, margin_m=2.0, origin=(100.0, 50.0))
+    s_near, d_near = road.road_coordinates(px, pz, pieces, margin_m=2.0, origin=(100.0, 50.0), reach_m=60.0)
+    close = np.abs(d_all) < 60.0
+    assert close.mean() > 0.6 and (~close).any()
+    np.testing.assert_allclose(d_near[close], d_all[close], atol=1e-3)
+    np.testing.assert_allclose(s_near[close], s_all[close], atol=1e-3)
+    assert np.all(np.abs(d_near[~close]) >= 60.0)
 
 
 def test_mip_texture_is_continuous_in_position_and_level_of_detail():

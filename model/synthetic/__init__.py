@@ -151,7 +151,7 @@ def make_sequence(preset: str = "kitti-like", frames: int = 100, seed: int = 0,
                   noise: float | None = None, suspension: bool = True, workers: int = 1) -> StereoSequence:
     """A streaming synthetic :class:`StereoSequence` with ``ground_truth`` and calibration set.
 
-    Frames render lazily while iterating (about 0.1 s of CPU per pair at 256x512, 0.6 s at 1241x376);
+    Frames render lazily while iterating (well under 0.1 s of CPU per pair at 256x512, about 0.3 s at 1241x376);
     ``workers > 1`` renders them in that many processes (same frames, in order). See the module doc for
     the other arguments; :func:`make_scenario` gives the same drive with access to depth and flow.
     """

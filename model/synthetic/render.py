@@ -7,20 +7,25 @@ unit z component in camera coordinates, the ray parameter ``t`` of a hit *is* it
 
 Visibility: the terrain quadric is solved in closed form for every pixel; each object that survives
 frustum culling is intersected in closed form (slab test for boxes, quadratics for cylinders and
-ellipsoids) only inside its screen rectangle (the projection of its clipped bounding box), front to back,
-skipping objects already hidden behind the depth buffer. That screen binning is the spatial structure:
-a pixel is tested against the few objects that can cover it.
+ellipsoids) only inside its screen rectangle (the projection of its clipped bounding box). That screen
+binning is the spatial structure: a pixel is tested against the few objects that can cover it. Objects
+with large rectangles are drawn nearest first, each only on the pixels where the depth buffer is still
+behind it; the many small ones are intersected in one vectorised batch of (object, pixel) pairs per kind.
 
 Shading: Lambertian albedo from band-limited procedural textures (mip-mapped noise and box-filtered
 stripe patterns, filtered by each pixel's footprint on the surface from ray differentials), lit by a sun,
 an ambient term, optional moving cloud shadows and exposure changes, then sensor noise and 8-bit output.
 Colour depends only on the surface point (and the filter width), so warping one view into another with
-the true depth reproduces it up to filtering and occlusions.
+the true depth reproduces it up to filtering and occlusions. Pixels are shaded grouped by material, in
+cache-sized blocks, and each pattern is evaluated only on the pixels it can reach (sidewalk slabs, road
+markings, shop windows, cornices); per-pixel ray quantities that do not depend on the camera's position
+are computed once for both images.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property, partial
 
 import numpy as np
 
@@ -28,7 +33,7 @@ from model.camera import StereoCalibration
 from model.geometry import se3_inverse
 from model.synthetic import scene as sc
 from model.synthetic.photometric import FramePhotometry
-from model.synthetic.texture import box, hash01, lattice_hash, pulse
+from model.synthetic.texture import Footprint, bands, box, hash01, lattice_hash, pulse
 
 MAX_RANGE_M = 300.0   # objects further than this are not drawn
 MAX_GROUND_M = 2000.0  # terrain hits beyond this count as sky
@@ -44,6 +49,10 @@ _G_CYL = _G_BOX0 + _N_BOX_MATERIALS
 _G_ELL = _G_CYL + 1
 _N_GROUPS = _G_ELL + 1
 F32 = np.float32
+_PIXEL = np.dtype((np.void, 16))  # one pixel of 4 float32 channels, moved as a unit
+_BIG_RECT_PX = 4096  # objects with larger screen rectangles are drawn one by one
+_CHUNK = 32768  # pixels shaded at once: the temporaries of a shader stay in the CPU cache
+_ROAD_REACH_M = 60.0  # ground further than this from every road piece is verge, whatever its road coordinates
 
 
 @dataclass
@@ -97,6 +106,23 @@ class Renderer:
         # per-box offset into the noise textures, so neighbouring buildings do not share a texture patch
         self._box_jitter = (hash01(b[:, 9].astype(np.int64), seed=7) * F32(8.0)) if len(b) else np.zeros(0, F32)
         self._box_cos32 = self.box_cos.astype(F32)
+        # shading tables, one row per field: geometry (the centre rows are filled per frame, anchor-relative)
+        # and facade parameters (floor height, window spacing, width and height, style, texture jitter)
+        n_box = len(b)
+        geometry = np.zeros((13, n_box), dtype=F32)
+        if n_box:
+            geometry[0], geometry[1] = self._box_sin32, self._box_cos32
+            geometry[4:9] = self._box32[:, 3:8].T
+            geometry[9:12] = self._box32[:, 10:13].T
+            geometry[12] = np.arange(n_box)
+        self._box_geometry = geometry
+        self._facade_fields = (np.concatenate([self._box32[:, 13:17].T, self._box32[:, 9:10].T, self._box_jitter[None]])
+                               if n_box else np.zeros((6, 0), F32))
+        self._group_table = np.concatenate([np.array([_G_GROUND, _G_SKY], np.int8), self._box_group,
+                                            np.array([_G_CYL, _G_ELL], np.int8)])
+        self._shaders = ([self._shade_sky, self._shade_ground]
+                         + [partial(self._shade_boxes, material=m) for m in range(_N_BOX_MATERIALS)]
+                         + [self._shade_cylinders, self._shade_ellipsoids])
         self._cyl32 = world.cylinders.astype(F32)
         self._ell32 = world.ellipsoids.astype(F32)
 
@@ -111,23 +137,45 @@ class Renderer:
         T = np.asarray(T_map_cam, dtype=np.float64)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             depth, ids, frame = self._visibility(T)
-            rgb = self._shade(depth, ids, frame, photometry)
-        rgb *= F32(photometry.gain)
-        if photometry.noise_std > 0:
-            rng = np.random.default_rng(list(noise_seed or (0,)))
-            noise = _gaussian_noise(rng, rgb.shape)
-            noise *= F32(0.5) + rgb
-            noise *= F32(photometry.noise_std)
-            rgb += noise
-        np.clip(rgb, 0.0, 1.0, out=rgb)
-        u8 = (rgb * F32(255.0) + F32(0.5)).astype(np.uint8)
-        depth = np.where(ids == SKY, F32(0.0), depth).astype(F32)
+            shaded = self._shade(depth, ids, frame, photometry)
+        rgb, u8 = self._expose(shaded, photometry, noise_seed)
+        np.copyto(depth, F32(0.0), where=ids == SKY)
         left_depth = depth[0]
-        disparity = np.where(left_depth > 0, F32(self.calib.fx * self.calib.baseline_m) / np.where(left_depth > 0, left_depth, 1), 0).astype(F32)
+        disparity = F32(self.calib.fx * self.calib.baseline_m) / np.where(left_depth > 0, left_depth, F32(np.inf))
         flow = valid = None
         if T_map_cam_next is not None:
             flow, valid = self.flow(left_depth, se3_inverse(T) @ np.asarray(T_map_cam_next, dtype=np.float64))
         return RenderedView(u8[0], u8[1], left_depth, depth[1], disparity, flow, valid, rgb[0], rgb[1])
+
+    def _expose(self, shaded: np.ndarray, phot: FramePhotometry, noise_seed) -> tuple[np.ndarray, np.ndarray]:
+        """Camera gain, sensor noise and 8-bit quantisation of the shaded colours ``(2*H*W, 4)`` (RGB and padding).
+
+        Returns the float32 ``(2,H,W,3)`` image in [0, 1] and its uint8 version; works in blocks of pixels, so
+        the temporaries stay in the CPU cache.
+        """
+        n = shaded.shape[0]
+        rgb = np.empty((n, 3), dtype=F32)
+        u8 = np.empty((n, 3), dtype=np.uint8)
+        noise_idx = None
+        if phot.noise_std > 0:
+            rng = np.random.default_rng(list(noise_seed or (0,)))
+            noise_idx = _noise_indices(rng, 3 * n)
+        gain = F32(phot.gain)
+        quantiles = _normal_quantiles() * F32(phot.noise_std)
+        for a in range(0, n, _CHUNK):
+            b = min(a + _CHUNK, n)
+            out = rgb[a:b]
+            np.multiply(shaded[a:b, :3], gain, out=out)
+            if noise_idx is not None:  # noise of std noise_std * (0.5 + intensity)
+                noise = out + F32(0.5)
+                noise *= quantiles.take(noise_idx[3 * a:3 * b]).reshape(b - a, 3)
+                out += noise
+            np.clip(out, 0.0, 1.0, out=out)
+            q = out * F32(255.0)
+            q += F32(0.5)
+            np.copyto(u8[a:b], q, casting="unsafe")
+        shape = (2, self.H, self.W, 3)
+        return rgb.reshape(shape), u8.reshape(shape)
 
     def flow(self, depth_m: np.ndarray, T_t_t1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Optical flow ``(H,W,2)`` of the left camera from frame t to t+1 given its depth (0 = sky, at infinity)
@@ -254,301 +302,423 @@ class Renderer:
         X1 = np.where(ok, X1, X0)
         return X0, X1, Y0, Y1, np.minimum(nears[0], nears[1])
 
-    def _draw_objects(self, frame, depth: np.ndarray, ids: np.ndarray) -> None:
-        world = self.world
-        jobs = []  # (near, kind, index, x0, x1, y0, y1)
+    def _jobs(self, frame):
+        """Culled objects with their screen rectangles, nearest first.
+
+        Returns ``(kinds, local, rects, near, params)``: per job its kind (0 box, 1 cylinder, 2 ellipsoid), its
+        position among that kind's culled objects, ``(x0, x1, y0, y1)`` half-open pixel bounds (int64 arrays) and
+        nearest depth; ``params[kind]`` is ``(table indices, hit parameters)``, the parameters ``(K, n)`` float32
+        with one column per culled object (rows: see :meth:`_hits`).
+        """
+        world, o_rel, anchor = self.world, frame["o_rel"], frame["anchor"]
+        per_kind = []
         b = world.boxes
         if len(b):
             centres = np.stack([b[:, 0], 0.5 * (b[:, 5] + b[:, 6]), b[:, 1]], axis=1)
             sel = self._cull(frame, centres, self.box_radius)
-            if len(sel):
-                s_, c_ = self.box_sin[sel], self.box_cos[sel]
-                hl, hw = b[sel, 3], b[sel, 4]
-                corners = _box_corners(b[sel, 0], b[sel, 1], s_, c_, hl, hw, b[sel, 5], b[sel, 6])
-                X0, X1, Y0, Y1, near = self._rects(frame, corners)
-                jobs += [(near[k], 0, int(i), X0[k], X1[k], Y0[k], Y1[k]) for k, i in enumerate(sel)]
+            s_, c_ = self.box_sin[sel], self.box_cos[sel]
+            corners = _box_corners(b[sel, 0], b[sel, 1], s_, c_, b[sel, 3], b[sel, 4], b[sel, 5], b[sel, 6])
+            # camera minus box centre (map x, z) for both cameras, then in the box frame (long and wide axes)
+            mx = o_rel[:, 0, None] - (b[sel, 0] - anchor[0])[None]
+            mz = o_rel[:, 2, None] - (b[sel, 1] - anchor[2])[None]
+            oy = np.broadcast_to((o_rel[:, 1] + anchor[1]).astype(F32)[:, None], (2, len(sel)))
+            B = self._box32
+            params = np.concatenate([(mx * s_ + mz * c_).astype(F32), (mx * c_ - mz * s_).astype(F32), oy,
+                                     self._box_sin32[sel][None], self._box_cos32[sel][None], B[sel, 3:7].T])
+            per_kind.append((sel, corners, params))
+        else:
+            per_kind.append(None)
         cy = world.cylinders
         if len(cy):
             centres = np.stack([cy[:, 0], 0.5 * (cy[:, 3] + cy[:, 4]), cy[:, 1]], axis=1)
-            radii = np.hypot(cy[:, 2], 0.5 * (cy[:, 4] - cy[:, 3]))
-            sel = self._cull(frame, centres, radii)
-            if len(sel):
-                r = cy[sel, 2]
-                corners = _box_corners(cy[sel, 0], cy[sel, 1], np.zeros_like(r), np.ones_like(r), r, r,
-                                       cy[sel, 3], cy[sel, 4])
-                X0, X1, Y0, Y1, near = self._rects(frame, corners)
-                jobs += [(near[k], 1, int(i), X0[k], X1[k], Y0[k], Y1[k]) for k, i in enumerate(sel)]
+            sel = self._cull(frame, centres, np.hypot(cy[:, 2], 0.5 * (cy[:, 4] - cy[:, 3])))
+            r = cy[sel, 2]
+            corners = _box_corners(cy[sel, 0], cy[sel, 1], np.zeros_like(r), np.ones_like(r), r, r,
+                                   cy[sel, 3], cy[sel, 4])
+            C = self._cyl32
+            mx = (o_rel[:, 0, None] - (cy[sel, 0] - anchor[0])[None]).astype(F32)
+            mz = (o_rel[:, 2, None] - (cy[sel, 1] - anchor[2])[None]).astype(F32)
+            oy = np.broadcast_to((o_rel[:, 1] + anchor[1]).astype(F32)[:, None], (2, len(sel)))
+            r2 = (cy[sel, 2] ** 2).astype(F32)
+            per_kind.append((sel, corners, np.concatenate([mx, mz, oy, mx * mx + mz * mz - r2, C[sel, 3:5].T])))
+        else:
+            per_kind.append(None)
         el = world.ellipsoids
         if len(el):
-            centres = el[:, 0:3]
-            radii = np.maximum(el[:, 3], el[:, 4])
-            sel = self._cull(frame, centres, radii)
-            if len(sel):
-                r, ry = el[sel, 3], el[sel, 4]
-                corners = _box_corners(el[sel, 0], el[sel, 2], np.zeros_like(r), np.ones_like(r), r, r,
-                                       el[sel, 1] - ry, el[sel, 1] + ry)
-                X0, X1, Y0, Y1, near = self._rects(frame, corners)
-                jobs += [(near[k], 2, int(i), X0[k], X1[k], Y0[k], Y1[k]) for k, i in enumerate(sel)]
-        jobs.sort(key=lambda j: j[0])
+            sel = self._cull(frame, el[:, 0:3], np.maximum(el[:, 3], el[:, 4]))
+            r, ry = el[sel, 3], el[sel, 4]
+            corners = _box_corners(el[sel, 0], el[sel, 2], np.zeros_like(r), np.ones_like(r), r, r,
+                                   el[sel, 1] - ry, el[sel, 1] + ry)
+            mx = (o_rel[:, 0, None] - (el[sel, 0] - anchor[0])[None]).astype(F32)
+            my = ((o_rel[:, 1, None] - (el[sel, 1] - anchor[1])[None]) * (r / ry)[None]).astype(F32)
+            mz = (o_rel[:, 2, None] - (el[sel, 2] - anchor[2])[None]).astype(F32)
+            r2 = (r ** 2).astype(F32)
+            per_kind.append((sel, corners, np.concatenate([mx, my, mz, mx * mx + my * my + mz * mz - r2,
+                                                           (r / ry).astype(F32)[None]])))
+        else:
+            per_kind.append(None)
+        kinds, local, rects, nears, params = [], [], [], [], []
+        for kind, entry in enumerate(per_kind):
+            if entry is None or len(entry[0]) == 0:
+                params.append(None)
+                continue
+            sel, corners, p = entry
+            X0, X1, Y0, Y1, near = self._rects(frame, corners)
+            kinds.append(np.full(len(sel), kind))
+            local.append(np.arange(len(sel)))
+            rects.append(np.stack([X0, X1, Y0, Y1]))
+            nears.append(near)
+            params.append((sel, p))
+        if not kinds:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((4, 0), np.int64), np.zeros(0), params
+        near = np.concatenate(nears)
+        order = np.argsort(near, kind="stable")
+        return (np.concatenate(kinds)[order], np.concatenate(local)[order], np.concatenate(rects, axis=1)[:, order],
+                near[order], params)
+
+    def _draw_objects(self, frame, depth: np.ndarray, ids: np.ndarray) -> None:
+        """Z-buffer the objects in view into ``depth`` and ``ids`` (both ``(2,H,W)``, updated in place).
+
+        Objects with a large screen rectangle are drawn one at a time, nearest first, each only on the pixels
+        where the depth buffer is still behind the object's nearest point. The many small ones (distant cars,
+        poles, signs, crowns) are intersected together as (object, pixel) pairs, one batch per primitive kind,
+        after the large ones. The z-buffer keeps the nearest hit, so the result does not depend on the order.
+        """
+        kinds, local, rects, nears, params = self._jobs(frame)
         Dx, Dy, Dz = frame["D"]
         inv_dy = F32(1.0) / Dy
-        o_rel = frame["o_rel"]
-        anchor = frame["anchor"]
-        for near, kind, i, x0, x1, y0, y1 in jobs:
-            if x1 <= x0 or y1 <= y0:
-                continue
+        D_flat = (Dx.reshape(-1), Dy.reshape(-1), Dz.reshape(-1), inv_dy.reshape(-1))
+        W = self.W
+        X0, X1, Y0, Y1 = rects
+        area = np.maximum(X1 - X0, 0) * np.maximum(Y1 - Y0, 0)
+        big = area >= _BIG_RECT_PX
+        for j in np.flatnonzero(big):
+            kind, k, near = int(kinds[j]), int(local[j]), _below(float(nears[j]))
+            x0, x1, y0, y1 = int(X0[j]), int(X1[j]), int(Y0[j]), int(Y1[j])
             zb = depth[:, y0:y1, x0:x1]
-            if near > 0 and zb.max() < near:
+            open_px = zb[0] > near
+            open_px |= zb[1] > near
+            n_open = int(np.count_nonzero(open_px))
+            if n_open == 0:
                 continue  # hidden behind what is already drawn
-            dx, dy, dz = Dx[y0:y1, x0:x1], Dy[y0:y1, x0:x1], Dz[y0:y1, x0:x1]
-            if kind == 0:
-                t = self._hit_box(i, o_rel, anchor, dx, dy, dz, inv_dy[y0:y1, x0:x1])
-                code = i
-            elif kind == 1:
-                t = self._hit_cylinder(i, o_rel, anchor, dx, dy, dz)
-                code = _CYL_BASE + i
-            else:
-                t = self._hit_ellipsoid(i, o_rel, anchor, dx, dy, dz)
-                code = _ELL_BASE + i
-            closer = t < zb
-            np.copyto(zb, t, where=closer)
-            np.copyto(ids[:, y0:y1, x0:x1], np.int32(code), where=closer)
+            sel, p = params[kind]
+            code = self._code(kind, int(sel[k]))
+            if n_open > 0.75 * open_px.size:  # test the whole rectangle
+                D = (Dx[y0:y1, x0:x1], Dy[y0:y1, x0:x1], Dz[y0:y1, x0:x1], inv_dy[y0:y1, x0:x1])
+                t = self._hits(kind, p[:, k, None, None], D)
+                closer = t < zb
+                np.copyto(zb, t, where=closer)
+                np.copyto(ids[:, y0:y1, x0:x1], np.int32(code), where=closer)
+            else:  # only the open pixels
+                loc = np.flatnonzero(open_px)
+                row = loc // (x1 - x0)
+                pix = (row + y0) * W + (loc - row * (x1 - x0) + x0)
+                t = self._hits(kind, p[:, k, None], tuple(d.take(pix) for d in D_flat))
+                self._scatter(depth, ids, pix, t, np.int32(code), unique=True)
+        small = np.flatnonzero(~big & (area > 0))
+        for kind in range(3):
+            jobs = small[kinds[small] == kind]
+            if len(jobs):
+                self._draw_batch(depth, ids, kind, local[jobs], rects[:, jobs], nears[jobs], params[kind], D_flat)
 
-    def _hit_box(self, i, o_rel, anchor, dx, dy, dz, idy):
-        """Ray parameters ``(2,h,w)`` of the first hit with upright box ``i`` (inf where missed): slab test in
-        the box frame for both cameras; ``idy`` is ``1 / dy``."""
-        b = self.world.boxes[i]
-        s, c = self.box_sin[i], self.box_cos[i]
-        m = o_rel - np.array([b[0] - anchor[0], 0.0, b[1] - anchor[2]])  # camera minus box centre (xz)
-        ol = (m[:, 0] * s + m[:, 2] * c).astype(F32)[:, None, None]
-        ow = (m[:, 0] * c - m[:, 2] * s).astype(F32)[:, None, None]
-        oy = (o_rel[:, 1] + anchor[1]).astype(F32)[:, None, None]
-        hl, hw = F32(b[3]), F32(b[4])
-        il = dx * F32(s)
-        il += dz * F32(c)
-        np.reciprocal(il, out=il)
-        iw = dx * F32(c)
-        iw -= dz * F32(s)
-        np.reciprocal(iw, out=iw)
-        tn, tf = _slab(-hl - ol, hl - ol, il)
-        t1, t2 = _slab(-hw - ow, hw - ow, iw)
-        np.maximum(tn, t1, out=tn)
-        np.minimum(tf, t2, out=tf)
-        t1, t2 = _slab(F32(b[5]) - oy, F32(b[6]) - oy, idy)
-        np.maximum(tn, t1, out=tn)
-        np.minimum(tf, t2, out=tf)
-        miss = tn > tf
-        miss |= tn <= 0
-        tn[miss] = np.inf
-        return tn
+    def _draw_batch(self, depth, ids, kind, local, rects, nears, params, D_flat) -> None:
+        """Intersect many small objects of one kind at once: every pixel of each object's rectangle that is
+        open (depth buffer behind the object's nearest point) in either camera becomes one (object, pixel) pair."""
+        W = self.W
+        x0, x1, y0, y1 = rects
+        w = x1 - x0
+        h = y1 - y0
+        # one entry per rectangle row, then one per pixel: pix = row start + position in the row
+        row_job = np.repeat(np.arange(len(h)), h)
+        row_y = np.arange(len(row_job)) - np.repeat(np.cumsum(h) - h, h) + y0.take(row_job)
+        row_w = w.take(row_job)
+        row_start = row_y * W + x0.take(row_job) - (np.cumsum(row_w) - row_w)
+        pix = np.repeat(row_start, row_w)
+        pix += np.arange(len(pix))
+        job = np.repeat(row_job, row_w)
+        near = _below(nears).astype(F32).take(job)
+        keep = np.flatnonzero(np.maximum(depth[0], depth[1]).reshape(-1).take(pix) > near)
+        if len(keep) == 0:
+            return
+        pix, job = pix.take(keep), job.take(keep)
+        obj = local.take(job)
+        sel, p = params
+        t = self._hits(kind, p.take(obj, axis=1), tuple(d.take(pix) for d in D_flat))
+        codes = self._code(kind, sel.take(obj)).astype(np.int32)
+        self._scatter(depth, ids, pix, t, codes, unique=False)
 
-    def _hit_cylinder(self, i, o_rel, anchor, dx, dy, dz):
-        cy = self.world.cylinders[i]
-        mx = (o_rel[:, 0] - (cy[0] - anchor[0])).astype(F32)[:, None, None]
-        mz = (o_rel[:, 2] - (cy[1] - anchor[2])).astype(F32)[:, None, None]
-        oy = (o_rel[:, 1] + anchor[1]).astype(F32)[:, None, None]
-        a = dx * dx + dz * dz
-        bb = mx * dx + mz * dz
-        cc = mx * mx + mz * mz - F32(cy[2] ** 2)
-        disc = bb * bb - a * cc
-        t = (-bb - np.sqrt(np.maximum(disc, F32(0)))) / a
-        y = oy + t * dy
-        ok = (disc >= 0) & (t > 0) & (y >= F32(cy[3])) & (y <= F32(cy[4]))
-        return np.where(ok, t, F32(np.inf))
+    def _scatter(self, depth, ids, pix, t, code, unique: bool) -> None:
+        """Write hits ``t`` ``(2,n)`` at flat pixels ``pix`` ``(n,)`` (of object ``code``, scalar or ``(n,)``) where
+        they are nearer than the depth buffer. ``unique``: no pixel appears twice in ``pix``."""
+        n_pix = self.H * self.W
+        flat_depth = depth.reshape(-1)
+        flat_ids = ids.reshape(-1)
+        where = pix[None, :] + np.array([[0], [n_pix]], dtype=pix.dtype)
+        closer = t < flat_depth[where]
+        where, t = where[closer], t[closer]
+        code = code if np.ndim(code) == 0 else np.broadcast_to(code, closer.shape)[closer]
+        if unique:
+            flat_depth[where] = t
+            flat_ids[where] = code
+            return
+        np.minimum.at(flat_depth, where, t)
+        won = t == flat_depth[where]
+        flat_ids[where[won]] = code if np.ndim(code) == 0 else code[won]
 
-    def _hit_ellipsoid(self, i, o_rel, anchor, dx, dy, dz):
-        el = self.world.ellipsoids[i]
-        k = F32(el[3] / el[4])
-        mx = (o_rel[:, 0] - (el[0] - anchor[0])).astype(F32)[:, None, None]
-        my = ((o_rel[:, 1] - (el[1] - anchor[1])) * (el[3] / el[4])).astype(F32)[:, None, None]
-        mz = (o_rel[:, 2] - (el[2] - anchor[2])).astype(F32)[:, None, None]
+    @staticmethod
+    def _code(kind: int, index):
+        """Primitive id of object ``index`` of ``kind`` (0 box, 1 cylinder, 2 ellipsoid)."""
+        return index + (0, _CYL_BASE, _ELL_BASE)[kind]
+
+    @staticmethod
+    def _hits(kind: int, p, D):
+        """Ray parameters ``(2, ...)`` (inf where missed) of both cameras' rays against objects of one kind.
+
+        ``p`` are the hit parameters from :meth:`_jobs`, rows first (two per camera-dependent parameter), the
+        rest broadcastable against the ray directions ``D = (dx, dy, dz, 1/dy)``. Rows: boxes: origin in the box
+        frame along its length and width (2 each), camera y (2), sin, cos, half length, half width, y_top,
+        y_bot; cylinders: origin minus axis x, z (2 each), camera y (2), ``|m|^2 - r^2`` (2), y_top, y_bot;
+        ellipsoids: origin minus centre x, y (scaled), z (2 each), ``|m|^2 - r^2`` (2), vertical scale.
+        """
+        dx, dy, dz, idy = D
+        if kind == 0:  # upright box: slab test in the box frame
+            ol, ow, oy, (s, c, hl, hw, y_top, y_bot) = p[0:2], p[2:4], p[4:6], p[6:12]
+            il = dx * s
+            il += dz * c
+            np.reciprocal(il, out=il)
+            iw = dx * c
+            iw -= dz * s
+            np.reciprocal(iw, out=iw)
+            tn, tf = _slab(-hl - ol, hl - ol, il)
+            t1, t2 = _slab(-hw - ow, hw - ow, iw)
+            np.maximum(tn, t1, out=tn)
+            np.minimum(tf, t2, out=tf)
+            t1, t2 = _slab(y_top - oy, y_bot - oy, idy)
+            np.maximum(tn, t1, out=tn)
+            np.minimum(tf, t2, out=tf)
+            miss = tn > tf
+            miss |= tn <= 0
+            tn[miss] = np.inf
+            return tn
+        if kind == 1:  # upright cylinder between y_top and y_bot
+            mx, mz, oy, cc, (y_top, y_bot) = p[0:2], p[2:4], p[4:6], p[6:8], p[8:10]
+            a = dx * dx + dz * dz
+            bb = mx * dx + mz * dz
+            disc = bb * bb - a * cc
+            t = (-bb - np.sqrt(np.maximum(disc, F32(0)))) / a
+            y = oy + t * dy
+            ok = (disc >= 0) & (t > 0) & (y >= y_top) & (y <= y_bot)
+            return np.where(ok, t, F32(np.inf))
+        mx, my, mz, cc, k = p[0:2], p[2:4], p[4:6], p[6:8], p[8]  # ellipsoid, scaled vertically by k into a sphere
         dyk = dy * k
         a = dx * dx + dyk * dyk + dz * dz
         bb = mx * dx + my * dyk + mz * dz
-        cc = mx * mx + my * my + mz * mz - F32(el[3] ** 2)
         disc = bb * bb - a * cc
         t = (-bb - np.sqrt(np.maximum(disc, F32(0)))) / a
         return np.where((disc >= 0) & (t > 0), t, F32(np.inf))
 
     # ----------------------------------------------------------------------------------------- shading
     def _shade(self, depth, ids, frame, phot: FramePhotometry) -> np.ndarray:
-        """Colours ``(2,H,W,3)`` float32 in [0, ~1] of every pixel.
+        """Colours ``(2*H*W, 4)`` float32 in [0, ~1] of every pixel of both cameras (RGB and padding).
 
-        Pixels are sorted once by shading group (sky, ground, each box material, cylinders, ellipsoids), so
-        every shader works on a contiguous slice, and scattered back at the end.
+        Pixels are sorted once by shading group (sky, ground, each box material, cylinders, ellipsoids; the left
+        camera's first within a group), so every shader works on contiguous slices of at most ``_CHUNK`` pixels,
+        and the colours are scattered back at the end.
         """
         H, W = self.H, self.W
         n_pix = H * W
         flat_ids = ids.reshape(-1)
-        flat_t = depth.reshape(-1)
-        Dx, Dy, Dz = (d.reshape(-1) for d in frame["D"])
         key = self._group_keys(flat_ids)
-        order = np.argsort(key, kind="stable").astype(np.int32)
-        starts = np.concatenate([[0], np.cumsum(np.bincount(key, minlength=_N_GROUPS))])
-        in_right = order >= n_pix
-        p = order - in_right.astype(np.int32) * np.int32(n_pix)
-        t = flat_t.take(order)
+        order = np.argsort(key, kind="stable")
+        starts = np.searchsorted(key.take(order), np.arange(_N_GROUPS + 1))
+        # within a group the left camera's pixels come first (stable sort): count them
+        n_left = [int(np.searchsorted(order[starts[g]:starts[g + 1]], n_pix)) for g in range(_N_GROUPS)]
+        pix = order.copy()  # pixel index within its camera's image
+        t = depth.reshape(-1).take(order)
         g_ids = flat_ids.take(order)
-        dx, dy, dz = Dx.take(p), Dy.take(p), Dz.take(p)
         ctx = _ShadeContext(self, frame, phot)
-        out = np.empty((2 * n_pix, 3), dtype=F32)
+        shaded = np.empty((2 * n_pix, 4), dtype=F32)  # RGB and padding: one 16-byte record per pixel
         for group in range(_N_GROUPS):
-            a, b = int(starts[group]), int(starts[group + 1])
-            if a == b:
-                continue
-            k = a + int(np.count_nonzero(~in_right[a:b]))  # pixels a..k-1 are the left camera's
-            ctx.split = k - a
-            args = (ctx, t[a:b], dx[a:b], dy[a:b], dz[a:b], g_ids[a:b])
-            if group == _G_SKY:
-                cols = self._shade_sky(*args)
-            elif group == _G_GROUND:
-                cols = self._shade_ground(*args)
-            elif group == _G_CYL:
-                cols = self._shade_cylinders(*args)
-            elif group == _G_ELL:
-                cols = self._shade_ellipsoids(*args)
-            else:
-                cols = self._shade_boxes(*args, material=group - _G_BOX0)
-            where = order[a:b]
-            for c in range(3):
-                out[where, c] = cols[c]
-        return out.reshape(2, H, W, 3)
-
-    def _group_keys(self, flat_ids: np.ndarray) -> np.ndarray:
-        """Shading group per pixel (int8): sky, ground, box material 0..5, cylinder, ellipsoid."""
-        n_box = len(self._box_group)
-        table = np.concatenate([self._box_group, np.array([_G_CYL, _G_ELL, _G_SKY, _G_GROUND], np.int8)])
-        # map each id to a row of `table`: boxes to their material, then cylinder, ellipsoid, sky, ground
-        row = np.minimum(flat_ids, np.int32(n_box))  # any object id >= n_box -> cylinder row for now
-        row = np.where(flat_ids >= _ELL_BASE, np.int32(n_box + 1), row)
-        row = np.where(flat_ids < 0, np.int32(n_box + 2) - (flat_ids + 1), row)  # SKY=-1 -> +2, GROUND=-2 -> +3
-        return table.take(row)
-
-    def _shade_sky(self, ctx, t, dx, dy, dz, ids):
-        look = self.world.preset.look
-        norm = np.sqrt(dx * dx + dy * dy + dz * dz)
-        elev = np.clip(-dy / norm, 0.0, 1.0)
-        mix = np.sqrt(elev)
-        up = np.maximum(-dy, F32(0.02))
-        tex = self.world.textures.coarse
-        cu = dx / up * F32(60.0) + F32(ctx.cloud_offset[0])
-        cv = dz / up * F32(60.0) + F32(ctx.cloud_offset[1])
-        cloud = tex.sample_level(cu, cv, 2)
-        cover = F32(look.cloud_cover)
-        amount = np.clip((cloud - (F32(1.0) - cover)) * F32(4.0), 0.0, 1.0) * np.clip(elev * F32(8.0), 0.0, 1.0)
-        sun = F32(0.6 + 0.4 * ctx.phot.sun_scale)
-        out = []
-        for k in range(3):
-            sky = F32(look.sky_horizon[k]) * (1 - mix) + F32(look.sky_zenith[k]) * mix
-            out.append((sky * (1 - amount) + F32(0.92) * amount) * sun)
+            g0, g1 = int(starts[group]), int(starts[group + 1])
+            split = g0 + int(n_left[group])
+            pix[split:g1] -= n_pix
+            n_chunks = -(-(g1 - g0) // _CHUNK)
+            bounds = [g0 + (g1 - g0) * j // max(n_chunks, 1) for j in range(n_chunks + 1)]
+            for a, b in zip(bounds[:-1], bounds[1:]):
+                ctx.split = min(max(split - a, 0), b - a)
+                cols = self._shaders[group](ctx, t[a:b], pix[a:b], g_ids[a:b])
+                for c in range(3):
+                    shaded[a:b, c] = cols[c]
+        out = np.empty_like(shaded)
+        out.view(_PIXEL).reshape(-1)[order] = shaded.view(_PIXEL).reshape(-1)
         return out
 
-    def _shade_ground(self, ctx, t, dx, dy, dz, ids):
+    def _group_keys(self, flat_ids: np.ndarray) -> np.ndarray:
+        """Shading group per pixel (int8): sky, ground, box material 0..6, cylinder, ellipsoid."""
+        n_box = len(self._box_group)
+        # rows of the table: ground, sky, the boxes' materials, then cylinders and ellipsoids (unsigned wrap-around)
+        row = flat_ids.view(np.uint32) + np.uint32(2)
+        np.minimum(row, np.uint32(n_box + 2), out=row)
+        row += flat_ids >= _ELL_BASE
+        return self._group_table.take(row)
+
+    def _shade_sky(self, ctx, t, pix, ids):
+        look = self.world.preset.look
+        dx, dy, dz = ctx.rays(pix)
+        norm = dx * dx
+        norm += dy * dy
+        norm += dz * dz
+        np.sqrt(norm, out=norm)
+        elev = np.clip(-dy / norm, 0.0, 1.0)
+        mix = np.sqrt(elev)
+        scale = F32(60.0) / np.maximum(-dy, F32(0.02))
+        tex = self.world.textures.coarse
+        cloud = tex.sample_level(dx * scale + F32(ctx.cloud_offset[0]), dz * scale + F32(ctx.cloud_offset[1]), 2)
+        cloud -= F32(1.0 - look.cloud_cover)
+        cloud *= F32(4.0)
+        np.clip(cloud, 0.0, 1.0, out=cloud)
+        elev *= F32(8.0)
+        np.clip(elev, 0.0, 1.0, out=elev)
+        amount = cloud * elev
+        sun = F32(0.6 + 0.4 * ctx.phot.sun_scale)
+        clear = (F32(1.0) - amount) * sun  # colour = sky * clear + 0.92 * sun * amount
+        amount *= F32(0.92) * sun
+        out = []
+        for k in range(3):
+            col = mix * F32(look.sky_zenith[k] - look.sky_horizon[k])
+            col += F32(look.sky_horizon[k])
+            col *= clear
+            col += amount
+            out.append(col)
+        return out
+
+    def _shade_ground(self, ctx, t, pix, ids):
         world = self.world
         look = world.preset.look
+        dx, _, dz = ctx.rays(pix)
         px, pz = ctx.points_xz(t, dx, dz)
-        n = ctx.ground_normal
-        f_fw, f_rt = ctx.footprints_plane(t, dx, dy, dz, n, (ctx.fw_axis, ctx.rt_axis))
+        f_fw, f_rt = ctx.ground_footprints(t, pix)
         f_max = np.maximum(f_fw, f_rt)
-        s, d = world.road.road_coordinates(px, pz, ctx.pieces, margin_m=2.0, origin=ctx.anchor_xz)
-        f_s, f_d = f_fw, f_rt
+        s, d = world.road.road_coordinates(px, pz, ctx.pieces, margin_m=2.0, origin=ctx.anchor_xz,
+                                           reach_m=_ROAD_REACH_M)
+        fs, fd = Footprint(f_fw), Footprint(f_rt)  # along the road and across it
         ad = np.abs(d)
         w_r, w_s = world.road_half_width_m, world.sidewalk_width_m
         tex = world.textures
         grain = tex.grain.sample(px, pz, f_max)
         stain = tex.coarse.sample_level(px, pz, 1)
-        w_road = box(ad, -1.0, w_r, f_d)
-        w_kerb = box(ad, w_r, w_r + 0.15, f_d)
-        w_walk = box(ad, w_r + 0.15, w_r + w_s, f_d)
-        w_verge = np.clip(F32(1.0) - w_road - w_kerb - w_walk, 0.0, 1.0)
-        # road markings: centre dashes, parking-lane lines, zebra crossings
-        mark = box(d, -0.07, 0.07, f_d) * pulse(s, 9.0, 3.0, f_s)
-        mark = np.maximum(mark, box(ad, w_r - 2.2, w_r - 2.08, f_d))
+        w_road, w_kerb, w_walk, w_verge = bands(ad, (-1.0, w_r, w_r + 0.15, w_r + w_s), fd)
+        # road markings: parking-lane lines, centre dashes, zebra crossings (patterns only where they can show)
+        mark = box(ad, w_r - 2.2, w_r - 2.08, fd)
+        centre = box(d, -0.07, 0.07, fd)
+        on = np.flatnonzero(centre > 0)
+        if len(on):
+            dash = centre.take(on) * pulse(s.take(on), 9.0, 3.0, fs.take(on))
+            mark[on] = np.maximum(mark.take(on), dash)
         for s_c in ctx.crossings:
-            zebra = box(s, s_c, s_c + 4.0, f_s) * pulse(d + F32(0.25), 1.0, 0.5, f_d) * box(ad, -1.0, w_r - 2.3, f_d)
-            mark = np.maximum(mark, zebra)
-        asphalt_l = (F32(0.7) + F32(0.6) * grain) * (F32(0.8) + F32(0.4) * stain)
-        walk_l = np.zeros_like(px)
+            on = np.flatnonzero((s + fs.half > s_c) & (s - fs.half < s_c + 4.0))
+            if len(on):
+                fs_c, fd_c = fs.take(on), fd.take(on)
+                zebra = box(s.take(on), s_c, s_c + 4.0, fs_c) * pulse(d.take(on) + F32(0.25), 1.0, 0.5, fd_c)
+                zebra *= box(ad.take(on), -1.0, w_r - 2.3, fd_c)
+                mark[on] = np.maximum(mark.take(on), zebra)
+        light = ctx.light(px, pz, ctx.ground_ndotl)
+        lit = F32(1.0) if np.ndim(light) else F32(light)  # a constant light is folded into the colours
+        # colour = asphalt * road + marking * paint + kerb + sidewalk * walk + verge colour * verge
+        road = (F32(0.7) + F32(0.6) * grain) * (F32(0.8) + F32(0.4) * stain)
+        road *= w_road
+        paint = F32(0.85) + F32(0.3) * grain
+        paint *= mark
+        paint *= w_road
+        road -= road * mark
+        kerb = F32(0.8) + F32(0.4) * grain
+        kerb *= w_kerb * (F32(0.62) * lit)
+        out = []
+        for k in range(3):
+            col = road * F32(look.asphalt[k] * lit)
+            col += paint * F32(look.marking[k] * lit)
+            col += kerb
+            out.append(col)
         on_walk = np.flatnonzero(w_walk > 0)
         if len(on_walk):  # paving slabs 0.6 m with joints and a little per-slab brightness variation
-            sw, dw, fs, fd = s.take(on_walk), d.take(on_walk), f_s.take(on_walk), f_d.take(on_walk)
-            joint = np.maximum(pulse(sw, 0.6, 0.025, fs), pulse(dw, 0.6, 0.025, fd))
-            fade = np.clip(F32(1.0) - np.maximum(fs, fd) * F32(3.0), 0.0, 1.0)
+            sw, dw, fs_w, fd_w = s.take(on_walk), d.take(on_walk), fs.take(on_walk), fd.take(on_walk)
+            joint = np.maximum(pulse(sw, 0.6, 0.025, fs_w), pulse(dw, 0.6, 0.025, fd_w))
+            fade = np.clip(F32(1.0) - f_max.take(on_walk) * F32(3.0), 0.0, 1.0)
             slab = F32(1.0) + F32(0.12) * (lattice_hash(np.floor(sw * F32(1 / 0.6)), np.floor(dw * F32(1 / 0.6)),
                                                         world.seed) - F32(0.5)) * fade
-            walk_l[on_walk] = (F32(0.8) + F32(0.35) * grain.take(on_walk)) * (F32(1.0) - F32(0.45) * joint) * slab
-        verge_l = np.zeros_like(px)
+            walk = (F32(0.8) + F32(0.35) * grain.take(on_walk)) * (F32(1.0) - F32(0.45) * joint) * slab
+            walk *= w_walk.take(on_walk)
+            for k in range(3):
+                out[k][on_walk] += walk * F32(look.sidewalk[k] * lit)
         on_verge = np.flatnonzero(w_verge > 0)
         if len(on_verge):
             leaf = tex.leaf.sample(px.take(on_verge), pz.take(on_verge), f_max.take(on_verge))
-            verge_l[on_verge] = (F32(0.5) + F32(0.9) * leaf) * (F32(0.8) + F32(0.4) * stain.take(on_verge))
-        light = ctx.light(px, pz, ctx.ground_ndotl)
-        out = []
-        for k in range(3):
-            road_c = F32(look.asphalt[k]) * asphalt_l * (1 - mark) + F32(look.marking[k]) * mark * (F32(0.85) + F32(0.3) * grain)
-            col = (w_road * road_c + w_kerb * F32(0.62) * (F32(0.8) + F32(0.4) * grain)
-                   + w_walk * F32(look.sidewalk[k]) * walk_l + w_verge * F32(look.verge[k]) * verge_l)
-            out.append(col * light)
+            verge = (F32(0.5) + F32(0.9) * leaf) * (F32(0.8) + F32(0.4) * stain.take(on_verge))
+            verge *= w_verge.take(on_verge)
+            for k in range(3):
+                out[k][on_verge] += verge * F32(look.verge[k] * lit)
+        if np.ndim(light):
+            for col in out:
+                col *= light
         return out
 
-    def _shade_boxes(self, ctx, t, dx, dy, dz, ids, material: int):
-        world = self.world
-        B = self._box32
+    def _shade_boxes(self, ctx, t, pix, ids, material: int):
+        ids = ids.astype(np.intp)
+        sn, cs, cx, cz, hl, hw, y_top, y_bot, y_ground, r, g, b, fid = ctx.box_geometry.take(ids, axis=1)
+        dx, dy, dz = ctx.rays(pix)
         px, py, pz = ctx.points(t, dx, dy, dz)
-        sn = self._box_sin32.take(ids)
-        cs = self._box_cos32.take(ids)
-        cx = (world.boxes[:, 0] - ctx.anchor[0]).astype(F32).take(ids)
-        cz = (world.boxes[:, 1] - ctx.anchor[2]).astype(F32).take(ids)
-        hl = B[:, 3].take(ids)
-        hw = B[:, 4].take(ids)
-        y_top = B[:, 5].take(ids)
-        y_bot = B[:, 6].take(ids)
-        y_ground = B[:, 7].take(ids)
         ex, ez = px - cx, pz - cz
-        lc = ex * sn + ez * cs
-        wc = ex * cs - ez * sn
+        lc = ex * sn  # box frame: along its length and across it
+        lc += ez * cs
+        wc = ex * cs
+        wc -= ez * sn
         e_l = hl - np.abs(lc)
         e_w = hw - np.abs(wc)
         e_t = py - y_top
         on_l = (e_l <= e_w) & (e_l <= e_t)
-        on_w = ~on_l & (e_w <= e_t)
-        on_top = ~on_l & ~on_w
+        on_w = (e_w <= e_t) & (e_w < e_l)
+        on_top = ~(on_l | on_w)
         sg_l = np.where(lc >= 0, F32(1), F32(-1))
         sg_w = np.where(wc >= 0, F32(1), F32(-1))
         # face normal (map frame) and texture coordinates: u along the face (its horizontal axis is
         # (-nz, 0, nx), left to right seen from outside), v up from the box's ground; on tops u, v = l, w
-        nx = np.where(on_l, sg_l * sn, np.where(on_w, sg_w * cs, F32(0)))
-        nz = np.where(on_l, sg_l * cs, np.where(on_w, -sg_w * sn, F32(0)))
-        ny = np.where(on_top, F32(-1), F32(0))
-        u = np.where(on_l, hw - sg_l * wc, np.where(on_w, hl + sg_w * lc, lc))
-        v = np.where(on_top, wc, y_ground - py)
-        f_u, f_v = ctx.footprints_vertical(t, dx, dy, dz, nx, nz)
-        tops = np.flatnonzero(on_top)
-        if len(tops):
-            fu_top, fv_top = ctx.footprints_horizontal(t.take(tops), dx.take(tops), dy.take(tops), dz.take(tops),
-                                                       sn.take(tops), cs.take(tops))
-            f_u[tops] = fu_top
-            f_v[tops] = fv_top
-        ndotl = ctx.ndotl(nx, ny, nz)
-        light = ctx.light(px, pz, ndotl)
-        part = _Face(ids, u, v, f_u, f_v, on_l, on_w, on_top, hl, hw, y_ground - y_top, y_ground - y_bot,
-                     (B[:, 10].take(ids), B[:, 11].take(ids), B[:, 12].take(ids)))
-        cols = _MATERIAL_SHADERS[material](self, part)
-        return [cols[k] * light for k in range(3)]
+        nx = np.where(on_l, sg_l * sn, sg_w * cs)
+        nz = np.where(on_l, sg_l * cs, -sg_w * sn)
+        n_top = int(np.count_nonzero(on_top))
+        if n_top:
+            nx[on_top] = 0.0
+            nz[on_top] = 0.0
+        u = np.where(on_l, hw - sg_l * wc, hl + sg_w * lc)
+        v = y_ground - py
+        f_u, f_v = ctx.footprints_vertical(t, pix, dx, dy, dz, nx, nz)
+        ndotl = nx * ctx.L[0]
+        ndotl += nz * ctx.L[2]
+        if n_top:
+            tops = np.flatnonzero(on_top)
+            u[tops] = lc.take(tops)
+            v[tops] = wc.take(tops)
+            ndotl[tops] = -ctx.L[1]
+            f_u[tops], f_v[tops] = ctx.footprints_horizontal(t.take(tops), dx.take(tops), dy.take(tops),
+                                                             dz.take(tops), sn.take(tops), cs.take(tops))
+        np.maximum(ndotl, F32(0.0), out=ndotl)
+        part = _Face(ids, fid, u, v, Footprint(f_u), Footprint(f_v), np.maximum(f_u, f_v), on_l, on_w,
+                     on_top if n_top else None, hl, hw, y_ground - y_top, y_ground - y_bot, (r, g, b),
+                     ctx.light(px, pz, ndotl))
+        return _MATERIAL_SHADERS[material](self, part)
 
-    def _shade_cylinders(self, ctx, t, dx, dy, dz, ids):
+    def _shade_cylinders(self, ctx, t, pix, ids):
         world = self.world
         C = self._cyl32
-        idx = ids - _CYL_BASE
+        idx = (ids - _CYL_BASE).astype(np.intp)
+        dx, dy, dz = ctx.rays(pix)
         px, py, pz = ctx.points(t, dx, dy, dz)
-        cx = (world.cylinders[:, 0] - ctx.anchor[0]).astype(F32).take(idx)
-        cz = (world.cylinders[:, 1] - ctx.anchor[2]).astype(F32).take(idx)
+        inv_r = ctx.cyl_inv_radius.take(idx)
+        nx = (px - ctx.cyl_x.take(idx)) * inv_r
+        nz = (pz - ctx.cyl_z.take(idx)) * inv_r
         rad = C[:, 2].take(idx)
-        nx = (px - cx) / rad
-        nz = (pz - cz) / rad
         u = np.arctan2(nz, nx) * rad
         v = C[:, 5].take(idx) - py
-        f_u, f_v = ctx.footprints_vertical(t, dx, dy, dz, nx, nz)
+        f_u, f_v = ctx.footprints_vertical(t, pix, dx, dy, dz, nx, nz)
         light = ctx.light(px, pz, ctx.ndotl(nx, F32(0), nz))
         is_trunk = C[:, 6].take(idx) == sc.MAT_TRUNK
         tex = world.textures.grain
@@ -561,34 +731,59 @@ class Renderer:
             bark = tex.sample(ut * F32(4.0) + offset.take(trunk), vt,
                               np.maximum(f_u.take(trunk) * F32(4.0), f_v.take(trunk)))
             shade[trunk] = F32(0.4) + F32(1.1) * bark
-        if len(pole):  # brushed metal
+        if len(pole):  # brushed metal with a reflective band
             up, vp = u.take(pole), v.take(pole)
             metal = tex.sample(up + offset.take(pole), vp * F32(0.3), np.maximum(f_u.take(pole), f_v.take(pole) * F32(0.3)))
-            shade[pole] = F32(0.8) + F32(0.3) * metal
-        band = box(v, 1.0, 1.25, f_v) * (~is_trunk)  # reflective band on poles
-        return [(C[:, 7 + k].take(idx) * shade * (1 - band) + F32(0.85) * band) * light for k in range(3)]
+            band = box(vp, 1.0, 1.25, f_v.take(pole))
+            shade[pole] = (F32(0.8) + F32(0.3) * metal) * (F32(1.0) - band)
+            band *= F32(0.85)
+            lit_band = np.zeros_like(u)
+            lit_band[pole] = band
+            lit_band *= light
+        shade *= light
+        out = []
+        for k in range(3):
+            col = C[:, 7 + k].take(idx) * shade
+            if len(pole):
+                col += lit_band
+            out.append(col)
+        return out
 
-    def _shade_ellipsoids(self, ctx, t, dx, dy, dz, ids):
+    def _shade_ellipsoids(self, ctx, t, pix, ids):
         world = self.world
         E = self._ell32
-        idx = ids - _ELL_BASE
+        idx = (ids - _ELL_BASE).astype(np.intp)
+        dx, dy, dz = ctx.rays(pix)
         px, py, pz = ctx.points(t, dx, dy, dz)
-        cx = (world.ellipsoids[:, 0] - ctx.anchor[0]).astype(F32).take(idx)
         cy = E[:, 1].take(idx)
-        cz = (world.ellipsoids[:, 2] - ctx.anchor[2]).astype(F32).take(idx)
         r = E[:, 3].take(idx)
-        ry = E[:, 4].take(idx)
-        gx, gy, gz = (px - cx) / (r * r), (py - cy) / (ry * ry), (pz - cz) / (r * r)
-        norm = np.sqrt(gx * gx + gy * gy + gz * gz)
-        nx, ny, nz = gx / norm, gy / norm, gz / norm
+        inv_r2 = ctx.ell_inv_r2.take(idx)
+        gx = (px - ctx.ell_x.take(idx)) * inv_r2
+        gy = (py - cy) * ctx.ell_inv_ry2.take(idx)
+        gz = (pz - ctx.ell_z.take(idx)) * inv_r2
+        inv_norm = gx * gx
+        inv_norm += gy * gy
+        inv_norm += gz * gz
+        np.sqrt(inv_norm, out=inv_norm)
+        np.reciprocal(inv_norm, out=inv_norm)
+        nx, ny, nz = gx * inv_norm, gy * inv_norm, gz * inv_norm
         u = np.arctan2(nz, nx) * r
         v = cy - py
-        horiz = np.maximum(np.sqrt(nx * nx + nz * nz), F32(0.2))  # crowns: footprint of the vertical tangent plane
-        f_u, f_v = ctx.footprints_vertical(t, dx, dy, dz, nx / horiz, nz / horiz)
-        leaf = world.textures.leaf.sample(u + idx.astype(F32) * F32(1.7), v, np.maximum(f_u, f_v))
+        # crowns: footprint of the vertical tangent plane
+        inv_h = F32(1.0) / np.maximum(np.sqrt(nx * nx + nz * nz), F32(0.2))
+        f_u, f_v = ctx.footprints_vertical(t, pix, dx, dy, dz, nx * inv_h, nz * inv_h)
+        u += idx.astype(F32) * F32(1.7)
+        leaf = world.textures.leaf.sample(u, v, np.maximum(f_u, f_v))
         light = ctx.light(px, pz, ctx.ndotl(nx, ny, nz)) * (F32(0.75) - F32(0.25) * ny)
         shade = F32(0.3) + F32(1.2) * leaf
-        return [E[:, 6 + k].take(idx) * shade * light for k in range(3)]
+        shade *= light
+        return [E[:, 6 + k].take(idx) * shade for k in range(3)]
+
+
+def _below(near):
+    """A depth safely below ``near`` (metres, float or array): pixels whose depth buffer is not beyond it cannot
+    be hit by an object whose nearest point is at ``near``, float32 rounding of the hit included."""
+    return near * (1.0 - 1e-4) - 1e-3
 
 
 def _slab(lo: np.ndarray, hi: np.ndarray, inv_d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -604,18 +799,22 @@ def _slab(lo: np.ndarray, hi: np.ndarray, inv_d: np.ndarray) -> tuple[np.ndarray
 _NORMAL_QUANTILES: np.ndarray | None = None
 
 
-def _gaussian_noise(rng: np.random.Generator, shape: tuple[int, ...]) -> np.ndarray:
-    """Standard normal float32 noise (4096-level quantile table indexed by random bytes: ~4x faster than
-    ``standard_normal`` and indistinguishable for sensor noise)."""
+def _normal_quantiles() -> np.ndarray:
+    """256 quantiles of the standard normal distribution (float32), computed once."""
     global _NORMAL_QUANTILES
     if _NORMAL_QUANTILES is None:
         from statistics import NormalDist
 
         nd = NormalDist()
-        _NORMAL_QUANTILES = np.array([nd.inv_cdf((i + 0.5) / 4096) for i in range(4096)], dtype=F32)
-    n = int(np.prod(shape))
-    idx = np.frombuffer(rng.bytes(2 * n), dtype=np.uint16) & np.uint16(4095)
-    return _NORMAL_QUANTILES.take(idx).reshape(shape)
+        _NORMAL_QUANTILES = np.array([nd.inv_cdf((i + 0.5) / 256) for i in range(256)], dtype=F32)
+    return _NORMAL_QUANTILES
+
+
+def _noise_indices(rng: np.random.Generator, n: int) -> np.ndarray:
+    """``n`` random indices (uint8) into :func:`_normal_quantiles`: standard normal noise as
+    ``_normal_quantiles().take(idx)``, several times faster than ``standard_normal`` and, at the few grey levels
+    of sensor noise, indistinguishable from it."""
+    return np.frombuffer(rng.bytes(n), dtype=np.uint8)
 
 
 _BOX_EDGES = np.array([[0, 1], [2, 3], [4, 5], [6, 7], [0, 2], [1, 3], [4, 6], [5, 7],
@@ -634,15 +833,19 @@ def _box_corners(x, z, s, c, hl, hw, y_top, y_bot) -> np.ndarray:
 
 
 class _ShadeContext:
-    """Per-frame shading facts: camera, light, footprints, road pieces in view."""
+    """Per-frame shading facts: camera, rays, light, footprints, road pieces in view, object tables."""
 
     def __init__(self, renderer: Renderer, frame, phot: FramePhotometry) -> None:
         world = renderer.world
+        self.renderer = renderer
         self.phot = phot
         self.R = frame["R"]
         self.anchor = frame["anchor"]
         self.anchor_xz = (float(self.anchor[0]), float(self.anchor[2]))
-        self.o_rel = frame["o_rel"].astype(F32)
+        o_rel = frame["o_rel"]
+        # camera origins (2,3): x and z relative to the anchor, y absolute (map, metres)
+        self.origins = np.stack([o_rel[:, 0], o_rel[:, 1] + self.anchor[1], o_rel[:, 2]], axis=1).astype(F32)
+        self.D = tuple(d.reshape(-1) for d in frame["D"])
         c = renderer.calib
         self.e_i = (self.R[:, 0] / c.fx).astype(F32)  # ray change per pixel column (map)
         self.e_j = (self.R[:, 1] / c.fy).astype(F32)  # per pixel row
@@ -681,6 +884,91 @@ class _ShadeContext:
                 keep.append(i)
         return keep
 
+    # ---- per-frame tables, built on first use
+    @cached_property
+    def box_geometry(self) -> np.ndarray:
+        """``(13, N)`` float32 box table for this frame: sin, cos, centre x and z (anchor-relative), half length,
+        half width, y_top, y_bot, y_ground, r, g, b and the box index (see :meth:`Renderer._box_geometry`)."""
+        table = self.renderer._box_geometry.copy()
+        boxes = self.world.boxes
+        table[2] = boxes[:, 0] - self.anchor[0]
+        table[3] = boxes[:, 1] - self.anchor[2]
+        return table
+
+    @cached_property
+    def cyl_x(self) -> np.ndarray:
+        return (self.world.cylinders[:, 0] - self.anchor[0]).astype(F32)
+
+    @cached_property
+    def cyl_z(self) -> np.ndarray:
+        return (self.world.cylinders[:, 1] - self.anchor[2]).astype(F32)
+
+    @cached_property
+    def cyl_inv_radius(self) -> np.ndarray:
+        return (1.0 / self.world.cylinders[:, 2]).astype(F32)
+
+    @cached_property
+    def ell_x(self) -> np.ndarray:
+        return (self.world.ellipsoids[:, 0] - self.anchor[0]).astype(F32)
+
+    @cached_property
+    def ell_z(self) -> np.ndarray:
+        return (self.world.ellipsoids[:, 2] - self.anchor[2]).astype(F32)
+
+    @cached_property
+    def ell_inv_r2(self) -> np.ndarray:
+        return (1.0 / self.world.ellipsoids[:, 3] ** 2).astype(F32)
+
+    @cached_property
+    def ell_inv_ry2(self) -> np.ndarray:
+        return (1.0 / self.world.ellipsoids[:, 4] ** 2).astype(F32)
+
+    @cached_property
+    def _ray_cross(self) -> tuple[np.ndarray, np.ndarray]:
+        """``e_i x D`` per image row ``(H,3)`` and ``e_j x D`` per image column ``(W,3)`` (map frame).
+
+        With ``D = R (x~, y~, 1)``, ``e_i = R e_x / fx`` and ``e_j = R e_y / fy``: ``e_i x D = R (0, -1, y~) / fx``
+        and ``e_j x D = R (1, 0, -x~) / fy``, so these ray-differential terms depend on the row or the column only.
+        """
+        r = self.renderer
+        R, c = self.R, r.calib
+        rows = np.stack([np.zeros(r.H), -np.ones(r.H), r.yt.astype(np.float64)], axis=1) @ R.T / c.fx
+        cols = np.stack([np.ones(r.W), np.zeros(r.W), -r.xt.astype(np.float64)], axis=1) @ R.T / c.fy
+        return rows, cols
+
+    @cached_property
+    def _vertical_u_numerator(self) -> np.ndarray:
+        """``|(e_i x D)_y| + |(e_j x D)_y|`` per pixel ``(H*W,)``: see :meth:`footprints_vertical`."""
+        rows, cols = self._ray_cross
+        return (np.abs(rows[:, 1])[:, None] + np.abs(cols[:, 1])[None, :]).astype(F32).reshape(-1)
+
+    @cached_property
+    def _ground_scale(self) -> tuple[np.ndarray, np.ndarray]:
+        """Ground footprints per metre of depth along the forward and right axes, per pixel ``(H*W,)`` each."""
+        rows, cols = self._ray_cross
+        n = self.ground_normal.astype(np.float64)
+        Dx, Dy, Dz = self.D
+        inv_nD = Dx * F32(n[0])
+        inv_nD += Dy * F32(n[1])
+        inv_nD += Dz * F32(n[2])
+        np.abs(inv_nD, out=inv_nD)
+        np.maximum(inv_nD, F32(1e-6), out=inv_nD)
+        np.reciprocal(inv_nD, out=inv_nD)
+        inv_nD = inv_nD.reshape(self.renderer.H, self.renderer.W)
+        out = []
+        for a in (self.fw_axis, self.rt_axis):
+            m = np.cross(a.astype(np.float64), n)
+            num = np.abs(rows @ m).astype(F32)[:, None] + np.abs(cols @ m).astype(F32)[None, :]
+            num *= inv_nD
+            out.append(num.reshape(-1))
+        return out[0], out[1]
+
+    # ---- per-pixel quantities
+    def rays(self, pix: np.ndarray):
+        """Ray directions ``(dx, dy, dz)`` (map, unit camera z) of pixels ``pix`` (flat indices in one image)."""
+        Dx, Dy, Dz = self.D
+        return Dx.take(pix), Dy.take(pix), Dz.take(pix)
+
     def points(self, t, dx, dy, dz):
         """Hit points ``(x, y, z)`` of a group's pixels: x and z relative to the anchor, y absolute (map, metres).
         The first ``self.split`` pixels belong to the left camera, the rest to the right one."""
@@ -688,10 +976,9 @@ class _ShadeContext:
         out = []
         for axis, d in enumerate((dx, dy, dz)):
             p = t * d
-            p[:k] += self.o_rel[0, axis]
-            p[k:] += self.o_rel[1, axis]
+            p[:k] += self.origins[0, axis]
+            p[k:] += self.origins[1, axis]
             out.append(p)
-        out[1] += F32(self.anchor[1])
         return out
 
     def points_xz(self, t, dx, dz):
@@ -700,18 +987,22 @@ class _ShadeContext:
         out = []
         for axis, d in ((0, dx), (2, dz)):
             p = t * d
-            p[:k] += self.o_rel[0, axis]
-            p[k:] += self.o_rel[1, axis]
+            p[:k] += self.origins[0, axis]
+            p[k:] += self.origins[1, axis]
             out.append(p)
         return out
 
     def ndotl(self, nx, ny, nz):
         """Clamped cosine of the sun on normals (map)."""
         L = self.L
-        return np.maximum(nx * L[0] + ny * L[1] + nz * L[2], F32(0.0))
+        out = nx * L[0]
+        out += ny * L[1]
+        out += nz * L[2]
+        return np.maximum(out, F32(0.0), out=out)
 
     def light(self, px, pz, ndotl):
-        """Irradiance factor at anchor-relative points: ambient + sun * cos * (cloud shadow)."""
+        """Irradiance factor at anchor-relative points: ambient + sun * cos * (cloud shadow). A scalar when
+        ``ndotl`` is one and there are no shadows."""
         lighting = self.world.preset.lighting
         sun = F32(lighting.sun * self.phot.sun_scale) * ndotl
         if self.phot.shadows:
@@ -722,37 +1013,38 @@ class _ShadeContext:
             sun = sun * (F32(1.0) - F32(lighting.shadow_depth) * shadow)
         return F32(lighting.ambient) + sun
 
-    def footprints_plane(self, t, dx, dy, dz, n, axes):
-        """Footprints (metres) along fixed unit ``axes`` on a plane of constant normal ``n`` (ray differentials)."""
-        nD = n[0] * dx + n[1] * dy + n[2] * dz
-        ni = F32(n @ self.e_i)
-        nj = F32(n @ self.e_j)
-        inv = F32(1.0) / np.where(np.abs(nD) > 1e-6, nD, F32(1e-6))
-        out = []
-        for a in axes:
-            aD = a[0] * dx + a[1] * dy + a[2] * dz
-            ai = F32(a @ self.e_i)
-            aj = F32(a @ self.e_j)
-            k = aD * inv
-            out.append(t * (np.abs(ai - k * ni) + np.abs(aj - k * nj)))
-        return out
+    def ground_footprints(self, t, pix):
+        """Footprints (metres) on the ground plane along the forward and right axes (ray differentials)."""
+        fw, rt = self._ground_scale
+        return t * fw.take(pix), t * rt.take(pix)
 
-    def footprints_vertical(self, t, dx, dy, dz, nx, nz):
+    def footprints_vertical(self, t, pix, dx, dy, dz, nx, nz):
         """Footprints ``(f_u, f_v)`` (metres) on vertical surfaces with horizontal unit normals ``(nx, 0, nz)``:
-        along the horizontal texture axis ``(-nz, 0, nx)`` and along up ``(0, -1, 0)`` (ray differentials)."""
+        along the horizontal texture axis ``a = (-nz, 0, nx)`` and along up ``(0, -1, 0)`` (ray differentials).
+
+        ``f_u = t (|a.e_i - k n.e_i| + |a.e_j - k n.e_j|)`` with ``k = a.D / n.D``; as
+        ``(a.e)(n.D) - (a.D)(n.e) = (a x n).(e x D)`` and ``a x n = (0, 1, 0)``, that is
+        ``t (|(e_i x D)_y| + |(e_j x D)_y|) / |n.D|``, whose numerator depends on the pixel only.
+        """
         ei, ej = self.e_i, self.e_j
-        nD = nx * dx + nz * dz
+        nD = nx * dx
+        nD += nz * dz
         np.copyto(nD, F32(1e-6), where=np.abs(nD) < 1e-6)
         inv = F32(1.0) / nD
-        ni = nx * ei[0] + nz * ei[2]
-        nj = nx * ej[0] + nz * ej[2]
-        k = (nx * dz - nz * dx) * inv  # (a_u . D) / (n . D)
-        f_u = np.abs(nx * ei[2] - nz * ei[0] - k * ni)
-        f_u += np.abs(nx * ej[2] - nz * ej[0] - k * nj)
+        f_u = self._vertical_u_numerator.take(pix)
+        f_u *= np.abs(inv)
         f_u *= t
+        ni = nx * ei[0]
+        ni += nz * ei[2]
+        nj = nx * ej[0]
+        nj += nz * ej[2]
         k = dy * inv  # -(up . D) / (n . D)
-        f_v = np.abs(k * ni - ei[1])
-        f_v += np.abs(k * nj - ej[1])
+        ni *= k
+        ni -= ei[1]
+        f_v = np.abs(ni)
+        nj *= k
+        nj -= ej[1]
+        f_v += np.abs(nj)
         f_v *= t
         return f_u, f_v
 
@@ -770,117 +1062,146 @@ class _ShadeContext:
 
 @dataclass
 class _Face:
-    """Box-face pixels of one material: box ids, texture coordinates ``u`` (along the face) and ``v`` (height
-    above the box's ground), footprints (metres), face flags, half sizes, and the heights of the box's top
-    and bottom above its ground (metres)."""
+    """Box-face pixels of one material: box indices (intp and float32), texture coordinates ``u`` (along the
+    face) and ``v`` (height above the box's ground), footprints (metres; prepared, and the larger raw one),
+    face flags (``on_top`` None when no pixel is on a top), half sizes, the heights of the box's top and bottom
+    above its ground (metres), the box colours and the light on each pixel."""
 
     ids: np.ndarray
+    fid: np.ndarray
     u: np.ndarray
     v: np.ndarray
-    f_u: np.ndarray
-    f_v: np.ndarray
+    fu: Footprint
+    fv: Footprint
+    f_max: np.ndarray
     on_l: np.ndarray
     on_w: np.ndarray
-    on_top: np.ndarray
+    on_top: np.ndarray | None
     hl: np.ndarray
     hw: np.ndarray
     height: np.ndarray
     bottom: np.ndarray
     rgb: tuple
+    light: np.ndarray
 
 
-def _facade(renderer: Renderer, f: _Face, brick: bool = False):
-    """Plaster or brick wall with a window grid (first floor up), shop windows, cornice and plinth."""
-    B = renderer._box32
-    ids = f.ids
-    floor_h = B[:, 13].take(ids)
-    spacing = B[:, 14].take(ids)
-    win_w = B[:, 15].take(ids)
-    win_h = B[:, 16].take(ids)
-    style = B[:, 9].take(ids)
-    tex = renderer.world.textures.grain
-    f_max = np.maximum(f.f_u, f.f_v)
-    u, v, fu, fv = f.u, f.v, f.f_u, f.f_v
-    width = np.where(f.on_l, F32(2) * f.hw, F32(2) * f.hl)
-    jitter = renderer._box_jitter.take(ids)
-    grain = tex.sample(u + jitter, v + jitter, f_max)
-    if brick:  # 0.24 x 0.075 m courses with 12 mm mortar, alternate courses offset by half a brick
-        course = F32(0.075)
-        odd = pulse(v, 0.15, 0.075, fv)
-        mortar_v = pulse(v, 0.075, 0.012, fv)
-        mortar_u = odd * pulse(u + F32(0.12), 0.24, 0.012, fu) + (1 - odd) * pulse(u, 0.24, 0.012, fu)
-        mortar = 1 - (1 - mortar_v) * (1 - mortar_u)
-        row = np.floor(v / course)
-        col = np.floor((u + np.where(np.mod(row, 2) > 0, F32(0.12), F32(0))) / F32(0.24))
-        brick_var = (lattice_hash(row, col, 3) - F32(0.5)) * np.clip(
-            F32(1) - f_max * F32(8.0), 0, 1)
-        wall = (F32(0.75) + F32(0.5) * grain + F32(0.35) * brick_var) * (1 - mortar) + F32(1.25) * mortar
-    else:
-        wall = F32(0.82) + F32(0.36) * grain
-    # windows: a grid of floor_h x spacing cells from the first floor up, shop windows on the ground floor
-    margin = box(u, 0.6, width - 0.6, fu) * box(v, floor_h, f.height - 0.9, fv)
-    wu = pulse(u - (spacing - win_w) * F32(0.5), spacing, win_w, fu)
-    wv = pulse(v - F32(0.9), floor_h, win_h, fv)
-    win = wu * wv * margin
-    frame_u = pulse(u - (spacing - win_w) * F32(0.5) + F32(0.08), spacing, win_w + F32(0.16), fu)
-    frame_v = pulse(v - F32(0.9) + F32(0.08), floor_h, win_h + F32(0.16), fv)
-    frame = np.clip(frame_u * frame_v * margin - win, 0, 1)
-    shop = box(u, 0.8, width - 0.8, fu) * box(v, 0.5, np.minimum(floor_h - 0.5, 2.8), fv) * pulse(
-        u - F32(0.8), spacing * 2, spacing * 2 - 0.5, fu)
-    win = np.maximum(win, shop)
-    cell = lattice_hash(np.floor(u / spacing), np.floor(v / floor_h), style)
-    glass = F32(0.07) + F32(0.14) * cell + F32(0.1) * grain
-    cornice = box(v, f.height - 0.45, f.height + 1.0, fv)
-    plinth = box(v, -2.0, 0.45, fv)
-    roof = f.on_top
+def _colours(f: _Face, scale: np.ndarray, offset=None, tint=None, tint_amount=None) -> list[np.ndarray]:
+    """``(box colour * scale + offset + tint * tint_amount) * light`` per channel (offset, tint_amount: arrays or
+    None; tint: an RGB triple)."""
+    scale = scale * f.light
+    if offset is not None:
+        offset = offset * f.light
+    if tint_amount is not None:
+        tint_amount = tint_amount * f.light
     out = []
     for k in range(3):
-        base = f.rgb[k] * wall * (1 - F32(0.25) * cornice) * (1 - F32(0.3) * plinth)
-        col = base * (1 - win - frame) + glass * win + F32(0.82) * frame
-        out.append(np.where(roof, F32(0.3), col))
-    return out
-
-
-def _car_body(renderer: Renderer, f: _Face):
-    tex = renderer.world.textures.grain
-    f_max = np.maximum(f.f_u, f.f_v)
-    u, v = f.u, f.v
-    grain = tex.sample(u * F32(0.25) + f.ids.astype(F32), v * F32(0.25), f_max * F32(0.25))
-    length = F32(2) * f.hl
-    # wheels on the long sides: discs of radius 0.33 m, 0.8 m in from the ends
-    rw = F32(0.33)
-    vc = F32(0.33) - F32(0.12)
-    d1 = np.sqrt((u - F32(0.85)) ** 2 + (v - vc) ** 2)
-    d2 = np.sqrt((u - (length - F32(0.85))) ** 2 + (v - vc) ** 2)
-    dist = np.minimum(d1, d2)
-    fr = np.maximum(f_max, F32(1e-3))
-    wheel = np.clip((rw - dist) / fr + F32(0.5), 0, 1) * f.on_w
-    hub = np.clip((F32(0.14) - dist) / fr + F32(0.5), 0, 1) * f.on_w
-    sill = box(v, -1.0, 0.3, f.f_v)
-    # lights and number plate on the ends
-    lamp = (box(u, 0.12, 0.38, f.f_u) + box(u, 2 * f.hw - 0.38, 2 * f.hw - 0.12, f.f_u)) * box(v, 0.55, 0.72, f.f_v) * f.on_l
-    plate = box(u, f.hw - 0.26, f.hw + 0.26, f.f_u) * box(v, 0.3, 0.42, f.f_v) * f.on_l
-    paint = F32(0.85) + F32(0.3) * grain
-    lamp_rgb = (0.8, 0.15, 0.1)
-    out = []
-    for k in range(3):
-        col = f.rgb[k] * paint * (1 - F32(0.6) * sill)
-        col = col * (1 - wheel) + wheel * (F32(0.05) * (1 - hub) + F32(0.45) * hub)
-        col = col * (1 - lamp - plate) + F32(lamp_rgb[k]) * lamp + F32(0.9) * plate
+        col = f.rgb[k] * scale
+        if offset is not None:
+            col += offset
+        if tint_amount is not None:
+            col += tint_amount * F32(tint[k])
         out.append(col)
     return out
 
 
-def _car_cabin(renderer: Renderer, f: _Face):
-    width = np.where(f.on_l, F32(2) * f.hw, F32(2) * f.hl)
-    u = f.u
-    glass = box(u, 0.08, width - 0.08, f.f_u) * box(f.v - f.bottom, 0.06, f.height - f.bottom - 0.06, f.f_v) * (1 - f.on_top)
+def _facade(renderer: Renderer, f: _Face, brick: bool = False):
+    """Plaster or brick wall with a window grid (first floor up), shop windows, cornice and plinth."""
+    floor_h, spacing, win_w, win_h, style, jitter = renderer._facade_fields.take(f.ids, axis=1)
     tex = renderer.world.textures.grain
-    refl = tex.sample(u * F32(0.5) + f.ids.astype(F32) * F32(3.1), f.v, np.maximum(f.f_u, f.f_v) * F32(0.5))
-    out = []
-    for k in range(3):
-        out.append(f.rgb[k] * (1 - glass) + (F32(0.05) + F32(0.12) * refl) * glass)
-    return out
+    u, v, fu, fv = f.u, f.v, f.fu, f.fv
+    width = np.where(f.on_l, f.hw, f.hl)
+    width *= F32(2)
+    grain = tex.sample(u + jitter, v + jitter, f.f_max)
+    if brick:  # 0.24 x 0.075 m courses with 12 mm mortar, alternate courses offset by half a brick
+        odd = pulse(v, 0.15, 0.075, fv)
+        mortar_v = pulse(v, 0.075, 0.012, fv)
+        mortar_u = pulse(u, 0.24, 0.012, fu)
+        mortar_u += odd * (pulse(u + F32(0.12), 0.24, 0.012, fu) - mortar_u)
+        mortar = mortar_u * mortar_v
+        np.subtract(mortar_u + mortar_v, mortar, out=mortar)  # 1 - (1 - mortar_v) (1 - mortar_u)
+        row = np.floor(v / F32(0.075))
+        odd_row = row - F32(2) * np.floor(row * F32(0.5))  # 1 on odd courses (floor: np.mod is slow)
+        col = np.floor((u + F32(0.12) * odd_row) / F32(0.24))
+        brick_var = (lattice_hash(row, col, 3) - F32(0.5)) * np.clip(F32(1) - f.f_max * F32(8.0), 0, 1)
+        wall = (F32(0.75) + F32(0.5) * grain + F32(0.35) * brick_var) * (1 - mortar) + F32(1.25) * mortar
+    else:
+        wall = F32(0.82) + F32(0.36) * grain
+    # windows: a grid of floor_h x spacing cells from the first floor up, shop windows on the ground floor
+    inv_sp = F32(1) / spacing
+    inv_fh = F32(1) / floor_h
+    margin = box(u, 0.6, width - F32(0.6), fu) * box(v, floor_h, f.height - F32(0.9), fv)
+    u_win = u - (spacing - win_w) * F32(0.5)
+    v_win = v - F32(0.9)
+    win = pulse(u_win, spacing, win_w, fu, inv_sp) * pulse(v_win, floor_h, win_h, fv, inv_fh)
+    win *= margin
+    u_win += F32(0.08)
+    v_win += F32(0.08)
+    frame = pulse(u_win, spacing, win_w + F32(0.16), fu, inv_sp) * pulse(v_win, floor_h, win_h + F32(0.16), fv, inv_fh)
+    frame *= margin
+    frame -= win
+    np.clip(frame, 0, 1, out=frame)
+    shop_top = np.minimum(floor_h - F32(0.5), F32(2.8))
+    low = np.flatnonzero((v - fv.half < shop_top) & (v + fv.half > F32(0.5)))
+    if len(low):  # shop windows only where the ground-floor band can show
+        ul, fu_l, sp_l = u.take(low), fu.take(low), spacing.take(low)
+        shop = box(ul, 0.8, width.take(low) - F32(0.8), fu_l) * box(v.take(low), 0.5, shop_top.take(low), fv.take(low))
+        shop *= pulse(ul - F32(0.8), sp_l * 2, sp_l * 2 - F32(0.5), fu_l, inv_sp.take(low) * F32(0.5))
+        win[low] = np.maximum(win.take(low), shop)
+    cell = lattice_hash(np.floor(u * inv_sp), np.floor(v * inv_fh), style)
+    glass = F32(0.07) + F32(0.14) * cell + F32(0.1) * grain
+    # colour = box colour * scale + offset, with scale = wall * (1 - win - frame) * cornice and plinth shading
+    scale = F32(1) - win - frame
+    scale *= wall
+    ends = np.flatnonzero((v + fv.half > f.height - F32(0.45)) | (v - fv.half < F32(0.45)))
+    if len(ends):  # cornice along the top, plinth along the bottom
+        ve, fv_e, he = v.take(ends), fv.take(ends), f.height.take(ends)
+        shading = (F32(1) - F32(0.25) * box(ve, he - F32(0.45), he + F32(1.0), fv_e)) * (
+            F32(1) - F32(0.3) * box(ve, -2.0, 0.45, fv_e))
+        scale[ends] *= shading
+    offset = glass * win
+    offset += F32(0.82) * frame
+    if f.on_top is not None:
+        scale[f.on_top] = 0.0
+        offset[f.on_top] = 0.3
+    return _colours(f, scale, offset)
+
+
+def _car_body(renderer: Renderer, f: _Face):
+    tex = renderer.world.textures.grain
+    u, v = f.u, f.v
+    grain = tex.sample(u * F32(0.25) + f.fid, v * F32(0.25), f.f_max * F32(0.25))
+    length = F32(2) * f.hl
+    # wheels on the long sides: discs of radius 0.33 m, 0.8 m in from the ends
+    rw = F32(0.33)
+    vc = F32(0.33) - F32(0.12)
+    dv2 = (v - vc) ** 2
+    d1 = np.sqrt((u - F32(0.85)) ** 2 + dv2)
+    d2 = np.sqrt((u - (length - F32(0.85))) ** 2 + dv2)
+    dist = np.minimum(d1, d2)
+    inv_fr = F32(1) / np.maximum(f.f_max, F32(1e-3))
+    wheel = np.clip((rw - dist) * inv_fr + F32(0.5), 0, 1) * f.on_w
+    hub = np.clip((F32(0.14) - dist) * inv_fr + F32(0.5), 0, 1) * f.on_w
+    sill = box(v, -1.0, 0.3, f.fv)
+    # lights and number plate on the ends
+    lamp = (box(u, 0.12, 0.38, f.fu) + box(u, 2 * f.hw - F32(0.38), 2 * f.hw - F32(0.12), f.fu)) * box(
+        v, 0.55, 0.72, f.fv) * f.on_l
+    plate = box(u, f.hw - F32(0.26), f.hw + F32(0.26), f.fu) * box(v, 0.3, 0.42, f.fv) * f.on_l
+    uncovered = F32(1) - lamp - plate
+    # paint * (1 - sill) * (1 - wheel) * uncovered, + wheel (tyre, hub) * uncovered + plate, + lamp colour
+    scale = (F32(0.85) + F32(0.3) * grain) * (F32(1) - F32(0.6) * sill) * (F32(1) - wheel) * uncovered
+    offset = wheel * (F32(0.05) + F32(0.4) * hub) * uncovered + F32(0.9) * plate
+    return _colours(f, scale, offset, (0.8, 0.15, 0.1), lamp)
+
+
+def _car_cabin(renderer: Renderer, f: _Face):
+    width = np.where(f.on_l, f.hw, f.hl)
+    width *= F32(2)
+    glass = box(f.u, 0.08, width - F32(0.08), f.fu) * box(f.v - f.bottom, 0.06, f.height - f.bottom - F32(0.06), f.fv)
+    if f.on_top is not None:
+        glass *= ~f.on_top
+    tex = renderer.world.textures.grain
+    refl = tex.sample(f.u * F32(0.5) + f.fid * F32(3.1), f.v, f.f_max * F32(0.5))
+    return _colours(f, F32(1) - glass, (F32(0.05) + F32(0.12) * refl) * glass)
 
 
 def _sign(renderer: Renderer, f: _Face):
@@ -888,25 +1209,23 @@ def _sign(renderer: Renderer, f: _Face):
     size = f.height - f.bottom
     v = f.v - f.bottom
     width = F32(2) * f.hw
-    inner = box(f.u, 0.06, width - 0.06, f.f_u) * box(v, 0.06, size - 0.06, f.f_v)
-    bar = box(f.u, 0.15, width - 0.15, f.f_u) * box(v, size * 0.5 - 0.06, size * 0.5 + 0.06, f.f_v)
-    out = []
-    for k in range(3):
-        front = F32(0.92) * (1 - inner) + f.rgb[k] * inner * (1 - bar) + F32(0.9) * bar
-        out.append(np.where(face, front, F32(0.5)))
-    return out
+    inner = box(f.u, 0.06, width - F32(0.06), f.fu) * box(v, 0.06, size - F32(0.06), f.fv)
+    bar = box(f.u, 0.15, width - F32(0.15), f.fu) * box(v, size * F32(0.5) - F32(0.06), size * F32(0.5) + F32(0.06), f.fv)
+    scale = inner * (F32(1) - bar) * face
+    offset = np.where(face, F32(0.92) * (F32(1) - inner) + F32(0.9) * bar, F32(0.5))
+    return _colours(f, scale, offset)
 
 
 def _hedge(renderer: Renderer, f: _Face):
-    leaf = renderer.world.textures.leaf.sample(f.u + f.ids.astype(F32) * F32(2.3), f.v, np.maximum(f.f_u, f.f_v))
-    return [f.rgb[k] * (F32(0.35) + F32(1.1) * leaf) for k in range(3)]
+    leaf = renderer.world.textures.leaf.sample(f.u + f.fid * F32(2.3), f.v, f.f_max)
+    return _colours(f, F32(0.35) + F32(1.1) * leaf)
 
 
 def _wall(renderer: Renderer, f: _Face):
-    grain = renderer.world.textures.grain.sample(f.u + f.ids.astype(F32) * F32(1.3), f.v, np.maximum(f.f_u, f.f_v))
-    joint = pulse(f.u, 2.0, 0.02, f.f_u)
-    cap = box(f.v, f.height - 0.12, f.height + 1.0, f.f_v)
-    return [f.rgb[k] * (F32(0.8) + F32(0.4) * grain) * (1 - F32(0.5) * joint) * (1 + F32(0.2) * cap) for k in range(3)]
+    grain = renderer.world.textures.grain.sample(f.u + f.fid * F32(1.3), f.v, f.f_max)
+    joint = pulse(f.u, 2.0, 0.02, f.fu)
+    cap = box(f.v, f.height - F32(0.12), f.height + F32(1.0), f.fv)
+    return _colours(f, (F32(0.8) + F32(0.4) * grain) * (F32(1) - F32(0.5) * joint) * (F32(1) + F32(0.2) * cap))
 
 
 def _brick_facade(renderer: Renderer, f: _Face):

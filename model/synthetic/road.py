@@ -40,6 +40,37 @@ class RoadPiece:
         z = self.z0 + (np.sin(theta) - np.sin(self.theta0)) / k
         return x, z, theta
 
+    def local_coordinates(self, x: np.ndarray, z: np.ndarray,
+                          origin: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+        """Arc length from the piece start and signed offset ``(s_local, d)`` (metres, float32) of ground points
+        ``(x, z)`` given as map coordinates minus ``origin``: the projection onto the (extended) centreline."""
+        ox, oz = origin
+        if self.kappa == 0.0:
+            hx, hz = np.sin(self.theta0), np.cos(self.theta0)
+            dx = x - np.float32(self.x0 - ox)
+            dz = z - np.float32(self.z0 - oz)
+            s_loc = dx * np.float32(hx)
+            s_loc += dz * np.float32(hz)
+            d = dx * np.float32(hz)
+            d -= dz * np.float32(hx)
+            return s_loc, d
+        k = self.kappa
+        cx = self.x0 + np.cos(self.theta0) / k
+        cz = self.z0 - np.sin(self.theta0) / k
+        vx = x - np.float32(cx - ox)
+        vz = z - np.float32(cz - oz)
+        theta = np.arctan2(vz, -vx) if k > 0 else np.arctan2(-vz, vx)
+        # unwrap around the middle of the piece (floor, as np.mod is slow), then arc length = angle / curvature
+        mid = self.theta0 + 0.5 * k * self.length
+        theta -= np.float32(mid - np.pi)
+        theta -= np.floor(theta * np.float32(0.5 / np.pi)) * np.float32(2 * np.pi)
+        theta += np.float32(0.5 * k * self.length - np.pi)  # now the angle turned from theta0
+        theta *= np.float32(1.0 / k)
+        rho = np.sqrt(vx * vx + vz * vz)
+        rho -= np.float32(1.0 / abs(k))
+        rho *= np.float32(-np.sign(k))
+        return theta, rho
+
 
 class Road:
     """A centreline made of :class:`RoadPiece` s, with lookups by arc length and by ground position."""
@@ -91,42 +122,59 @@ class Road:
         return list(range(lo, hi + 1))
 
     def road_coordinates(self, x: np.ndarray, z: np.ndarray, piece_ids: list[int], margin_m: float = 1.0,
-                         origin: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+                         origin: tuple[float, float] = (0.0, 0.0),
+                         reach_m: float | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Road coordinates ``(s, d)`` (metres) of ground points, searched among ``piece_ids``.
 
         Each point takes the piece whose arc-length range (extended by ``margin_m``) contains its
         projection and whose centreline is nearest. Points no piece claims get ``d = 1e4``.
-        ``x, z`` are map coordinates minus ``origin`` (arrays of one shape; float32 in, float32 out).
+        ``x, z`` are map coordinates minus ``origin`` (1-D arrays of one length; float32 in, float32 out).
+        ``reach_m``: a piece is only tried on the points inside its bounding box grown by that much (faster);
+        points nearer than ``reach_m`` to their piece get the same answer, farther ones ``|d| >= reach_m``.
         """
         ox, oz = origin
         dtype = np.result_type(x, np.float32)
         best_s = np.zeros(np.shape(x), dtype=dtype)
         best_d = np.full(np.shape(x), 1e4, dtype=dtype)
+        n = np.size(x)
         for i in piece_ids:
             p = self.pieces[i]
-            if p.kappa == 0.0:
-                hx, hz = np.sin(p.theta0), np.cos(p.theta0)
-                dx = x - np.float32(p.x0 - ox)
-                dz = z - np.float32(p.z0 - oz)
-                s_loc = dx * np.float32(hx) + dz * np.float32(hz)
-                d = dx * np.float32(hz) - dz * np.float32(hx)
+            sub = None
+            xs, zs = x, z
+            if reach_m is not None:
+                x0, x1, z0, z1 = self._bounds(i, reach_m + margin_m)
+                near = (x > np.float32(x0 - ox)) & (x < np.float32(x1 - ox))
+                near &= (z > np.float32(z0 - oz)) & (z < np.float32(z1 - oz))
+                count = int(np.count_nonzero(near))
+                if count == 0:
+                    continue
+                if count < 0.6 * n:
+                    sub = np.flatnonzero(near)
+                    xs, zs = x.take(sub), z.take(sub)
+            s_loc, d = p.local_coordinates(xs, zs, (ox, oz))
+            s_loc += np.float32(p.s0)
+            d_best = best_d if sub is None else best_d.take(sub)
+            inside = np.abs(d) < np.abs(d_best)
+            inside &= s_loc >= np.float32(p.s0 - margin_m)
+            inside &= s_loc <= np.float32(p.s0 + p.length + margin_m)
+            if sub is None:
+                np.copyto(best_s, s_loc, where=inside)
+                np.copyto(best_d, d, where=inside)
             else:
-                k = p.kappa
-                cx = p.x0 + np.cos(p.theta0) / k
-                cz = p.z0 - np.sin(p.theta0) / k
-                vx = x - np.float32(cx - ox)
-                vz = z - np.float32(cz - oz)
-                theta = np.arctan2(vz, -vx) if k > 0 else np.arctan2(-vz, vx)
-                # unwrap around the middle of the piece, then arc length = angle / curvature
-                mid = p.theta0 + 0.5 * k * p.length
-                dtheta = np.mod(theta - np.float32(mid) + np.float32(np.pi), np.float32(2 * np.pi)) - np.float32(np.pi)
-                s_loc = (dtheta + np.float32(mid - p.theta0)) * np.float32(1.0 / k)
-                rho = np.sqrt(vx * vx + vz * vz)
-                d = np.float32(np.sign(k)) * (np.float32(1.0 / abs(k)) - rho)
-            inside = (s_loc >= -margin_m) & (s_loc <= p.length + margin_m) & (np.abs(d) < np.abs(best_d))
-            best_s = np.where(inside, s_loc + np.float32(p.s0), best_s)
-            best_d = np.where(inside, d, best_d)
+                hit = np.flatnonzero(inside)
+                best_s[sub.take(hit)] = s_loc.take(hit)
+                best_d[sub.take(hit)] = d.take(hit)
         return best_s, best_d
+
+    def _bounds(self, i: int, grow_m: float) -> tuple[float, float, float, float]:
+        """Bounding box ``(x0, x1, z0, z1)`` (map) of piece ``i``'s centreline grown by ``grow_m`` metres (cached)."""
+        cache = self.__dict__.setdefault("_bounds_cache", {})
+        key = (i, grow_m)
+        if key not in cache:
+            xs, zs = self.piece_samples(i)
+            g = grow_m + 1.0  # + the arc's sagitta between 5 m samples (< 0.3 m for any radius >= 12 m)
+            cache[key] = (float(xs.min()) - g, float(xs.max()) + g, float(zs.min()) - g, float(zs.max()) + g)
+        return cache[key]
 
     def sample(self, step_m: float = 1.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Centreline samples every ``step_m`` metres: ``(s, x, z, theta)``."""

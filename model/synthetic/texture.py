@@ -39,22 +39,22 @@ class MipTexture:
         while pyramid[-1].shape[0] > 1:
             pyramid.append(_downsample2(pyramid[-1]))
         self.levels = len(pyramid)
-        self._flat = np.concatenate([p.ravel() for p in pyramid]).astype(np.float32)
-        # each level paired with its parent resampled onto its grid: one complex64 gather serves both levels
-        # of a trilinear lookup (real = level l, imag = level l+1 at the same place)
-        pairs = []
+        self._mean = float(pyramid[-1][0, 0])
+        # Every level is stored with one more (wrapped) row and column, so the four texels of a bilinear cell
+        # are at i, i + 1, i + stride, i + stride + 1. Two tables: the level alone (float32), and the level
+        # with the difference to its parent resampled onto its grid (complex64: real = level l, imag = level
+        # l+1 minus level l), so that one gather per corner serves both levels of a trilinear lookup.
+        flat, pairs = [], []
         for lvl, p in enumerate(pyramid):
             parent = _upsample2(pyramid[lvl + 1]) if lvl + 1 < len(pyramid) else p
-            pairs.append((p + 1j * parent).astype(np.complex64).ravel())
+            flat.append(_pad_wrap(p).ravel())
+            pairs.append(_pad_wrap(p + 1j * (parent - p)).astype(np.complex64).ravel())
+        self._flat = np.concatenate(flat).astype(np.float32)
         self._pairs = np.concatenate(pairs)
         sizes = np.array([p.shape[0] for p in pyramid], dtype=np.int64)
-        self._offsets = np.concatenate([[0], np.cumsum(sizes * sizes)[:-1]]).astype(np.int64)
         self._sizes = sizes
+        self._offsets = np.concatenate([[0], np.cumsum((sizes + 1) ** 2)[:-1]]).astype(np.int32)
         self._texel0 = self.period_m / size
-        self._scales = (2.0 ** -np.arange(self.levels)).astype(np.float32)
-        self._masks = (sizes - 1).astype(np.int32)
-        self._offsets32 = self._offsets.astype(np.int32)
-        self._shifts = np.log2(sizes).astype(np.int32)
 
     def sample(self, u: np.ndarray, v: np.ndarray, footprint: np.ndarray) -> np.ndarray:
         """Trilinear lookup at surface coordinates ``u, v`` (metres, any shape) with footprints (metres).
@@ -68,71 +68,68 @@ class MipTexture:
         np.clip(lod, 0.0, self.levels - 1.0001, out=lod)
         level = lod.astype(np.int32)
         lod -= level  # fraction towards the coarser level
-        inv_texel = np.float32(1.0 / self._texel0)
-        c = self._bilinear(u * inv_texel, v * inv_texel, level, self._pairs)
-        lo = c.real
-        out = c.imag - lo
-        out *= lod
-        out += lo
+        c = self._bilinear(u, v, level, self._pairs)
+        out = c.imag * lod
+        out += c.real
         return out
 
     def sample_level(self, u: np.ndarray, v: np.ndarray, level: int) -> np.ndarray:
         """Bilinear lookup at one fixed mip ``level`` (cheaper; for deliberately blurry lookups)."""
-        level = int(np.clip(level, 0, self.levels - 1))
-        inv_texel = np.float32(1.0 / self._texel0)
-        return self._bilinear(u * inv_texel, v * inv_texel, level)
+        return self._bilinear(u, v, int(np.clip(level, 0, self.levels - 1)), self._flat)
 
-    def _bilinear(self, us: np.ndarray, vs: np.ndarray, level, table: np.ndarray | None = None) -> np.ndarray:
-        """Bilinear lookup at mip ``level`` (int or int32 array) of level-0 texel coordinates ``us, vs`` (wrapping),
-        in ``table`` (the float32 pyramid by default, or the complex64 level pairs)."""
+    def _bilinear(self, u: np.ndarray, v: np.ndarray, level, table: np.ndarray) -> np.ndarray:
+        """Bilinear lookup in ``table`` (the padded float32 levels or complex64 level pairs) at mip ``level``
+        (an int, or int32 per sample) of surface coordinates ``u, v`` (metres, wrapping)."""
         if np.isscalar(level):
-            scale = np.float32(2.0 ** -level)
+            per_m = np.float32(2.0 ** -level / self._texel0)
             mask = np.int32(self._sizes[level] - 1)
-            offset = np.int32(self._offsets[level])
-            shift = np.int32(int(np.log2(self._sizes[level])))
+            offset = self._offsets[level]
         else:
-            level = np.minimum(level, self.levels - 1)
-            scale = self._scales.take(level)
-            mask = self._masks.take(level)
-            offset = self._offsets32.take(level)
-            shift = self._shifts.take(level)
-        x = us * scale  # texel j of level l sits at u = j * texel_l (corner-aligned)
-        y = vs * scale
-        x0f = np.floor(x)
-        y0f = np.floor(y)
-        fx = x - x0f
-        fy = y - y0f
-        x0 = x0f.astype(np.int32)
-        y0 = y0f.astype(np.int32)
-        x1 = x0 + 1
-        y1 = y0 + 1
-        x0 &= mask
-        x1 &= mask
-        y0 &= mask
-        y1 &= mask
-        y0 <<= shift
-        y1 <<= shift
-        y0 += offset
-        y1 += offset
-        flat = self._flat if table is None else table
-        a = flat.take(y0 + x0)
-        b = flat.take(y0 + x1)
-        c = flat.take(y1 + x0)
-        d = flat.take(y1 + x1)
+            per_m = np.ldexp(np.float32(1.0 / self._texel0), -level)
+            mask = np.right_shift(np.int32(self.size), level)
+            mask -= 1
+            offset = self._offsets.take(level)
+        x = u * per_m  # texel j of level l sits at u = j * texel_l (corner-aligned)
+        y = v * per_m
+        x0 = np.floor(x)
+        y0 = np.floor(y)
+        x -= x0  # fractions inside the cell
+        y -= y0
+        step = mask + 2  # one padded row
+        i = y0.astype(np.int32)
+        i &= mask
+        i *= step
+        j = x0.astype(np.int32)
+        j &= mask
+        i += j
+        i += offset
+        a = table.take(i)
+        i += 1
+        b = table.take(i)
+        i += step
+        d = table.take(i)
+        i -= 1
+        c = table.take(i)
+        # corners a (x0, y0), b (x1, y0), c (x0, y1), d (x1, y1): along x, then along y
         b -= a
-        b *= fx
+        b *= x
         a += b
         d -= c
-        d *= fx
+        d *= x
         c += d
         c -= a
-        c *= fy
+        c *= y
         c += a
         return c
 
     def mean(self) -> float:
         """The texture's average value (its coarsest mip level)."""
-        return float(self._flat[-1])
+        return self._mean
+
+
+def _pad_wrap(level: np.ndarray) -> np.ndarray:
+    """``(s+1, s+1)`` copy of a ``(s, s)`` tileable level with its first row and column repeated at the end."""
+    return np.concatenate([level, level[:1]], axis=0)[:, list(range(level.shape[1])) + [0]]
 
 
 def _downsample2(image: np.ndarray) -> np.ndarray:
@@ -183,57 +180,106 @@ def squash(field: np.ndarray, contrast: float = 1.0) -> np.ndarray:
     return (0.5 + 0.5 * np.tanh(0.5 * contrast * field)).astype(np.float32)
 
 
-def pulse(x: np.ndarray, period: float, width: float, footprint: np.ndarray) -> np.ndarray:
+class Footprint:
+    """A filter width prepared once for the several :func:`box` / :func:`pulse` filters along one coordinate.
+
+    Attributes:
+        f: the footprint (metres, float32 array), at least 0.1 mm; half: ``f / 2``; inv: ``1 / f``.
+    """
+
+    __slots__ = ("f", "half", "inv")
+
+    def __init__(self, footprint: np.ndarray) -> None:
+        self.f = np.maximum(footprint, np.float32(1e-4))
+        self.half = self.f * np.float32(0.5)
+        self.inv = np.float32(1.0) / self.f
+
+    def take(self, index: np.ndarray) -> "Footprint":
+        """The footprints of the samples ``index`` (a 1-D integer array)."""
+        out = Footprint.__new__(Footprint)
+        out.f, out.half, out.inv = self.f.take(index), self.half.take(index), self.inv.take(index)
+        return out
+
+
+def _footprint(footprint) -> Footprint:
+    return footprint if isinstance(footprint, Footprint) else Footprint(footprint)
+
+
+def pulse(x: np.ndarray, period, width, footprint, inv_period=None) -> np.ndarray:
     """Box-filtered periodic pulse: the fraction of ``[x - f/2, x + f/2]`` inside stripes ``[kP, kP + width)``.
 
     Args:
         x: coordinate along the pattern, metres (any shape, float32).
-        period: stripe period P (metres); width: stripe width (metres, 0 <= width <= P).
-        footprint: filter width f per sample (metres), same shape as ``x`` or broadcastable.
+        period: stripe period P (metres); width: stripe width (metres, 0 <= width <= P); scalars or arrays
+            like ``x``.
+        footprint: filter width f per sample (metres, like ``x``), or a :class:`Footprint`.
+        inv_period: ``1 / period`` when the caller has it already (float32).
     Returns:
         coverage in [0, 1] (float32); tends to ``width / period`` when the footprint spans many periods.
     """
-    if np.ndim(x) == 0 and np.ndim(footprint) == 0:
+    if np.ndim(x) == 0 and np.ndim(footprint) == 0 and not isinstance(footprint, Footprint):
         return float(pulse(np.array([x], np.float32), period, width, np.array([footprint], np.float32))[0])
-    f = np.maximum(footprint, np.float32(1e-4))
-    inv_p = np.float32(1.0 / period)
-    p = np.float32(period)
-    w = np.float32(width)
+    fp = _footprint(footprint)
+    p = np.float32(period) if np.ndim(period) == 0 else period
+    w = np.float32(width) if np.ndim(width) == 0 else width
+    inv_p = inv_period if inv_period is not None else (
+        np.float32(1.0 / period) if np.ndim(period) == 0 else np.float32(1.0) / period)
     # a = start of the footprint relative to the stripe period it falls in, b = a + f
-    a = x - np.float32(0.5) * f
+    a = x - fp.half
     k = a * inv_p
     np.floor(k, out=k)
     k *= p
     a -= k
-    b = a + f
+    b = a + fp.f
     # integral of the stripe indicator from 0 to b, minus that from 0 to a (a < P, so that is min(a, w))
     kb = b * inv_p
     np.floor(kb, out=kb)
     kb *= p
     b -= kb
     np.minimum(b, w, out=b)
-    kb *= np.float32(width / period)
+    kb *= w * inv_p
     b += kb
     np.minimum(a, w, out=a)
     b -= a
-    b /= f
+    b *= fp.inv
     return b
 
 
-def box(x: np.ndarray, lo: float | np.ndarray, hi: float | np.ndarray, footprint: np.ndarray) -> np.ndarray:
-    """Box-filtered indicator of ``lo <= x < hi``: fraction of ``[x - f/2, x + f/2]`` inside ``[lo, hi)``."""
-    if np.ndim(x) == 0 and np.ndim(footprint) == 0:
+def box(x: np.ndarray, lo, hi, footprint) -> np.ndarray:
+    """Box-filtered indicator of ``lo <= x < hi``: fraction of ``[x - f/2, x + f/2]`` inside ``[lo, hi)``.
+
+    ``footprint``: filter widths (metres, like ``x``) or a :class:`Footprint`; ``lo``, ``hi``: scalars or arrays.
+    """
+    if np.ndim(x) == 0 and np.ndim(footprint) == 0 and not isinstance(footprint, Footprint):
         return float(box(np.array([x], np.float32), lo, hi, np.array([footprint], np.float32))[0])
-    f = np.maximum(footprint, np.float32(1e-4))
-    half = np.float32(0.5) * f
-    top = x + half
+    fp = _footprint(footprint)
+    top = x + fp.half
     np.minimum(top, hi, out=top)
-    bottom = x - half
+    bottom = x - fp.half
     np.maximum(bottom, lo, out=bottom)
     top -= bottom
-    top /= f
+    top *= fp.inv
     np.clip(top, 0.0, 1.0, out=top)
     return top
+
+
+def bands(x: np.ndarray, edges, footprint) -> list[np.ndarray]:
+    """Box-filtered indicators of the adjacent intervals ``[edges[i], edges[i+1])`` (increasing scalar edges),
+    the same as :func:`box` for each (from one cumulative coverage per edge), then the rest: the fraction of the
+    footprint outside ``[edges[0], edges[-1])``."""
+    fp = _footprint(footprint)
+    start = x - fp.half
+    below = []  # fraction of the footprint below each edge
+    for e in edges:
+        c = np.float32(e) - start
+        c *= fp.inv
+        np.clip(c, 0.0, 1.0, out=c)
+        below.append(c)
+    out = [hi - lo for lo, hi in zip(below[:-1], below[1:])]
+    rest = below[0] - below[-1]
+    rest += np.float32(1.0)
+    out.append(rest)
+    return out
 
 
 def hash01(*ints: np.ndarray, seed: int = 0) -> np.ndarray:
