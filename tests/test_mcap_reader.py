@@ -96,6 +96,8 @@ def test_unchunked_log_reads_in_file_order(tmp_path):
     assert read.info["read_mode"] == "linear"
     assert _same_pixels(_frames(read), images)
     assert read.ground_truth is not None and len(read.ground_truth) == 5
+    one_pass = open_mcap(tmp_path / "flat.mcap", index_pass=False)
+    assert _same_pixels(_frames(one_pass), images) and len(one_pass.ground_truth) == 5
 
 
 def test_sequence_iterates_twice_and_stops_early_cleanly(tmp_path):
@@ -329,6 +331,8 @@ def test_truncated_log_is_salvaged_up_to_the_cut(tmp_path):
     assert read.info["read_mode"] == "salvage" and read.info["salvage"]["messages_before_cut"] > 0
     assert "truncated" in read.info["notes"][0]
     assert 2 <= len(frames) < 10 and _same_pixels(frames, images)
+    one_pass = open_mcap(cut, index_pass=False)
+    assert len(_frames(one_pass)) == len(frames) and one_pass.info["pairs"] == read.info["pairs"]
     tiny = tmp_path / "tiny.mcap"
     tiny.write_bytes(data[:40])
     with pytest.raises(InputError, match="truncated") as err:
@@ -499,3 +503,142 @@ def test_chunks_overlapping_in_time_fall_back_to_the_library_merge(tmp_path):
     rights = [m["data"] for t, _, m, _ in messages if t == "/cam/right/image_raw"]
     lefts = [m["data"] for t, _, m, _ in messages if t == "/cam/left/image_raw"]
     assert [f.right.tobytes() for f in frames] == rights and [f.left.tobytes() for f in frames] == lefts
+    one_pass = _frames(open_mcap(path, index_pass=False))
+    assert [f.right.tobytes() for f in one_pass] == rights and [f.left.tobytes() for f in one_pass] == lefts
+
+
+# ------------------------------------------------------------------------- one pass (index_pass=False)
+
+
+def _reference_pairs(left_ns, right_ns, tolerance_ns):
+    """Mutual nearest stamps within the tolerance, ties to the earlier stamp, by brute force."""
+    def nearest(stamp, others):
+        return min(range(len(others)), key=lambda k: (abs(others[k] - stamp), k))
+
+    return [(i, j) for i, t in enumerate(left_ns) for j in [nearest(t, right_ns)]
+            if abs(t - right_ns[j]) <= tolerance_ns and nearest(right_ns[j], left_ns) == i]
+
+
+def test_streaming_pairer_decides_the_mutual_nearest_pairing_as_stamps_arrive():
+    from model.data.stereo_pairing import LEFT, RIGHT, StreamingPairer, pair_by_stamp
+
+    rng = np.random.default_rng(7)
+    for trial in range(150):
+        n = int(rng.integers(1, 30))
+        grid = np.arange(n) * 100
+        left = sorted({int(t + rng.integers(-5, 6)) for t in grid if rng.random() > 0.2})
+        right = sorted({int(t + rng.integers(-60, 61)) for t in grid if rng.random() > 0.2})
+        tolerance = int(rng.integers(0, 70))
+        expected = _reference_pairs(left, right, tolerance) if left and right else []
+        # arrival order: each stream in order, interleaved by a random latency (as log time would)
+        arrivals = sorted([(t + int(rng.integers(0, 300)), LEFT, t) for t in left]
+                          + [(t + int(rng.integers(0, 300)), RIGHT, t) for t in right])
+        order = {LEFT: iter(left), RIGHT: iter(right)}
+        pairer = StreamingPairer(tolerance)
+        decided = []
+        for _, stream, _ in arrivals:
+            decided += pairer.add(stream, next(order[stream]))
+        decided += pairer.finish()
+        pairs = [(i, j) for i, j in decided if i >= 0 and j >= 0]
+        assert pairs == expected, trial
+        assert sorted(i for i, _ in decided if i >= 0) == list(range(len(left)))  # each left decided once
+        assert sorted(j for _, j in decided if j >= 0) == list(range(len(right)))
+        assert pairer.unmatched == [len(left) - len(pairs), len(right) - len(pairs)]
+        batch = pair_by_stamp(np.array(left, np.int64), np.array(right, np.int64), tolerance)
+        assert list(zip(batch.left.tolist(), batch.right.tolist())) == expected
+    # stamps wait only for the other stream to reach them, or to end
+    pairer = StreamingPairer(5)
+    assert pairer.add(RIGHT, 100) == [] and pairer.add(LEFT, 98) == []  # a later left may lie nearer to 100
+    assert pairer.undecided(LEFT) == 1 and pairer.add(LEFT, 150) == [(0, 0)]
+    assert pairer.end(RIGHT) == [(1, -1)]  # no right will come nearer to 150
+    assert pairer.add(LEFT, 400) == [(2, -1)] and pairer.undecided(LEFT) == 0
+    with pytest.raises(ValueError):
+        pairer.add(RIGHT, 300)
+
+
+@pytest.mark.parametrize("options", [{}, {"stride": 2}, {"max_frames": 3}, {"start_s": 0.35, "end_s": 0.95},
+                                     {"stride": 3, "max_frames": 2, "ground_truth_topic": "none"}])
+def test_one_pass_gives_the_frames_counts_and_ground_truth_of_the_index_pass(tmp_path, options):
+    sequence, images = random_sequence(frames=12)
+    rng = np.random.default_rng(3)
+    path = tmp_path / "drops.mcap"
+    write_stereo_mcap(path, sequence, drop_left=[3], drop_right=[5, 6],
+                      right_stamp_offset_s=rng.uniform(-0.002, 0.002, 12),
+                      log_latency_s=0.01 + rng.uniform(0, 0.02, 12), stamp_origin_ns=STAMP0_NS, chunk_size=20_000)
+    counted = open_mcap(path, **options)
+    one_pass = open_mcap(path, index_pass=False, **options)
+    assert one_pass.length is None and one_pass.ground_truth is None and one_pass.info["pairs"] is None
+    expected, frames = _frames(counted), _frames(one_pass)
+    assert [(f.index, f.timestamp_s) for f in frames] == [(f.index, f.timestamp_s) for f in expected]
+    assert all(np.array_equal(f.left, e.left) and np.array_equal(f.right, e.right) for f, e in zip(frames, expected))
+    assert one_pass.length == counted.length == len(frames) > 0
+    assert one_pass.info == {**counted.info, "index_pass": False}
+    if counted.ground_truth is None:
+        assert one_pass.ground_truth is None and options.get("ground_truth_topic") == "none"
+    else:
+        assert np.array_equal(one_pass.ground_truth.frame_indices, counted.ground_truth.frame_indices)
+        assert np.allclose(one_pass.ground_truth.T_world_cam, counted.ground_truth.T_world_cam, atol=1e-12)
+    assert [f.index for f in _frames(one_pass)] == [f.index for f in expected]  # iterating again: same frames
+
+
+def test_run_path_decompresses_each_chunk_once(tmp_path, monkeypatch):
+    from collections import Counter
+
+    from api_schemas.jobs import JobParams
+    from model.data.mcap_log import McapLog
+    from services.worker.pipeline import open_job_sequence
+
+    sequence, images = random_sequence(frames=12)
+    path = tmp_path / "run.mcap"
+    write_stereo_mcap(path, sequence, chunk_size=8_000, stamp_origin_ns=STAMP0_NS)  # with ground truth poses
+    chunks = len(McapLog(path)._chunk_indexes)
+    reads: Counter = Counter()  # chunk offset -> times it was mapped and decompressed
+    map_chunk = McapLog._map_chunk
+
+    def counted_map_chunk(self, fh, chunk_index):
+        reads[chunk_index.chunk_start_offset] += 1
+        return map_chunk(self, fh, chunk_index)
+
+    monkeypatch.setattr(McapLog, "_map_chunk", counted_map_chunk)
+    opened = open_job_sequence(path, JobParams(), tmp_path / "work")
+    at_open = Counter(reads)
+    frames = _frames(opened)
+    assert _same_pixels(frames, images) and opened.length == 12 and opened.info["pairs"] == 12
+    assert opened.ground_truth is not None and len(opened.ground_truth) == 12
+    assert 0 < sum(at_open.values()) < chunks / 4  # the start of the log: /tf_static, calibrations, first images
+    assert reads - at_open == Counter({offset: 1 for offset in reads}) and len(reads) == chunks
+    reads.clear()
+    _frames(open_mcap(path))  # the default open counts the pairs first, then decodes: (nearly) every chunk twice
+    assert sum(reads.values()) >= sum(at_open.values()) + 2 * (chunks - 1)
+
+
+def test_one_pass_reads_again_what_its_look_ahead_dropped(tmp_path):
+    from model.data.mcap_reader import LOOKAHEAD_IMAGES
+
+    frames = LOOKAHEAD_IMAGES + 12
+    messages = stereo_messages(frames=frames, width=16, height=12)
+    lag_ns = (frames + 2) * 100_000_000  # the right camera's messages are logged after every left one
+    lagged = sorted(((t, s, m, log + (lag_ns if "/right/" in t else 0)) for t, s, m, log in messages),
+                    key=lambda m: m[3])
+    path = write_ros2_log(tmp_path / "lag.mcap", lagged, chunk_size=4_000)
+    counted = open_mcap(path)
+    one_pass = open_mcap(path, index_pass=False)
+    expected, got = _frames(counted), _frames(one_pass)
+    assert len(got) == len(expected) == frames
+    assert all(np.array_equal(f.left, e.left) and np.array_equal(f.right, e.right) for f, e in zip(got, expected))
+    assert counted.info["reread_images"] == 0 and one_pass.info["reread_images"] == frames - LOOKAHEAD_IMAGES
+
+
+def test_one_pass_reports_bad_stamps_and_no_pairs_when_it_iterates(tmp_path):
+    stamps = [STAMP0_NS + k * 100_000_000 for k in (0, 1, 2, 1, 4, 5)]
+    backwards = open_mcap(write_ros2_log(tmp_path / "back.mcap", stereo_messages(left_stamps_ns=stamps)),
+                          index_pass=False)
+    with pytest.raises(InputError, match="backwards") as err:
+        _frames(backwards)
+    assert _code(err) == "non_monotonic_stamps"
+    sequence, _ = random_sequence(frames=4)
+    write_stereo_mcap(tmp_path / "off.mcap", sequence, right_stamp_offset_s=0.03)
+    apart = open_mcap(tmp_path / "off.mcap", index_pass=False)
+    with pytest.raises(InputError, match="no stereo pairs") as err:
+        _frames(apart)
+    assert _code(err) == "no_pairs" and "30 ms" in str(err.value) and apart.length is None

@@ -3,16 +3,20 @@
 Figures, for a raw (rgb8, zstd chunks), a JPEG (zstd chunks) and a raw log with uncompressed chunks
 (``raw_uncompressed``), all of the same textured frames:
 
-* ``pairs_per_s`` / ``mb_per_s``: stereo pairs and log megabytes per second through :func:`open_mcap` and a
-  full iteration of the sequence (opening included: the index pass is part of every job's ingest);
-  ``iterate_pairs_per_s`` counts the iteration alone;
+* ``pairs_per_s`` / ``mb_per_s``: stereo pairs and log megabytes per second through a job's ingest,
+  :func:`open_mcap` with ``index_pass=False`` and a full iteration of the sequence (opening included; the
+  iteration pairs while it decodes, one pass over the log);
+* ``index_pass_pairs_per_s``: the same through :func:`open_mcap`'s default, which counts the pairs at open
+  (the pass ``tgvo inspect`` needs) and then iterates; ``iterate_pairs_per_s`` counts an iteration alone
+  of a sequence whose pairs are known;
 * ``bare_pairs_per_s``: a bare ``mcap`` reader iterating the same two image topics and decoding their ROS 2
   messages (``iter_decoded_messages`` with the ROS 2 decoder factory), no pixel conversion;
-* ``ratio_vs_bare_reader``: ours end to end over the bare reader (``ratio_vs_bare_reader_iteration``: the
-  iteration alone over it); for JPEG, where decoding the pictures dominates, also
-  ``ratio_vs_bare_reader_and_imdecode`` against the bare reader followed by ``cv2.imdecode``;
-* ``rss_ratio_10x``: peak RSS of a child process that opens and iterates a log 10x longer than another, over
-  the peak for the short one (each log in its own process; its ``VmHWM``).
+* ``ratio_vs_bare_reader``: a job's ingest over the bare reader (``ratio_vs_bare_reader_index_pass``: the
+  default open and iteration over it; ``ratio_vs_bare_reader_iteration``: the iteration alone over it); for
+  JPEG, where decoding the pictures dominates, also ``ratio_vs_bare_reader_and_imdecode`` against the bare
+  reader followed by ``cv2.imdecode``;
+* ``rss_ratio_10x``: peak RSS of a child process that opens a log 10x longer than another as a job does and
+  iterates it, over the peak for the short one (each log in its own process; its ``VmHWM``).
 
 Timings are the best of ``repeats`` interleaved runs, wall clock (``cpu_ratio_vs_bare_reader`` compares the
 process CPU times instead, which shared machines disturb less), on whatever else the machine is doing.
@@ -50,7 +54,7 @@ def peak_kb():
 import cv2
 from model.data.mcap_reader import open_mcap
 before = peak_kb()
-sequence = open_mcap(sys.argv[1])
+sequence = open_mcap(sys.argv[1], index_pass=False)
 frames = sum(1 for _ in sequence)
 print(json.dumps({"frames": frames, "peak_kb": peak_kb(), "after_imports_kb": before}))
 """
@@ -118,7 +122,8 @@ def _throughput(path: Path, topics: list[str], width: int, height: int, repeats:
 
     sequence = open_mcap(path)
     contenders = {
-        "ours": lambda: sum(1 for _ in open_mcap(path)),
+        "ours": lambda: sum(1 for _ in open_mcap(path, index_pass=False)),
+        "index_pass": lambda: sum(1 for _ in open_mcap(path)),
         "iterate": lambda: sum(1 for _ in sequence),
         "bare": lambda: _bare_reader(path, topics) // 2,
     }
@@ -137,11 +142,13 @@ def _throughput(path: Path, topics: list[str], width: int, height: int, repeats:
         "pairs": n,
         "log_mb": round(size_mb, 2),
         "pairs_per_s": n / wall["ours"],
+        "index_pass_pairs_per_s": pairs["index_pass"] / wall["index_pass"],
         "iterate_pairs_per_s": n / wall["iterate"],
         "mb_per_s": size_mb / wall["ours"],
         "decoded_mb_per_s": n * 2 * width * height * 3 / 1e6 / wall["ours"],
         "bare_pairs_per_s": pairs["bare"] / wall["bare"],
         "ratio_vs_bare_reader": (n / wall["ours"]) / (pairs["bare"] / wall["bare"]),
+        "ratio_vs_bare_reader_index_pass": (pairs["index_pass"] / wall["index_pass"]) / (pairs["bare"] / wall["bare"]),
         "ratio_vs_bare_reader_iteration": (n / wall["iterate"]) / (pairs["bare"] / wall["bare"]),
         "cpu_ratio_vs_bare_reader": cpu["bare"] / cpu["ours"],
     }

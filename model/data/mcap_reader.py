@@ -1,16 +1,19 @@
 """Opening a stereo MCAP log (ROS 2 or Foxglove) as a streaming :class:`~model.sequence.StereoSequence`.
 
-:func:`open_mcap` works in two stages and never holds more than a few images:
+:func:`open_mcap` never holds more than a few images:
 
 1. At open: choose the topics (given, or guessed by :mod:`model.data.stereo_topics`); read every
    ``/tf_static`` message, the first calibration message of each camera and the first image of each side
-   (usually all in the first chunk); then one *index pass* over the image topics of the time window that
-   parses only the fields before the pixels of each image (stamp, size, encoding), and a read of the
-   ground-truth messages around the window. Left and right images are paired by header stamp
-   (:func:`model.data.stereo_pairing.pair_by_stamp`), the stride and frame limit are applied, and the
-   ground truth is interpolated to the left stamps of the kept pairs.
-2. On every iteration: the image topics are read again and only the images of kept pairs are decoded
-   (then rectified when the calibration says they are raw); frames come out in pair order.
+   (usually all in the first chunk), which settles the image size, calibration and rectification.
+2. The *scan*: one pass over the image topics of the time window, and the ground-truth messages around it,
+   that checks each image's header (stamp, size, encoding), pairs left and right by header stamp as the
+   stamps arrive (:class:`model.data.stereo_pairing.StreamingPairer`) and applies the stride and frame
+   limit; the ground truth is interpolated to the left stamps of the kept pairs when it completes.
+   With ``index_pass=True`` (the default; ``tgvo inspect``) the scan runs at open over the fields before the
+   pixels, so the counts are known up front. With ``index_pass=False`` (a job) it is the first iteration:
+   the kept pairs are decoded as they are decided, and each chunk of the log is decompressed once.
+3. Every later iteration reads the image topics again and decodes only the images of kept pairs (then
+   rectified when the calibration says they are raw); frames come out in pair order.
 
 Conventions:
   * ``StereoFrame.index`` is the position of the left image among the left images of the window (0-based):
@@ -26,6 +29,7 @@ from __future__ import annotations
 
 import os
 from array import array
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -47,7 +51,7 @@ from model.data.mcap_messages import (
     read_image_head,
     transforms_from_message,
 )
-from model.data.stereo_pairing import count_dropped, median_rate_hz, nearest_offset_ns, pair_by_stamp
+from model.data.stereo_pairing import LEFT, RIGHT, StreamingPairer, count_dropped, median_rate_hz, nearest_offset_ns
 from model.data.stereo_rectification import RectifiedStereo, Rectifier, rectified_stereo
 from model.data.stereo_topics import (
     TopicSummary,
@@ -67,10 +71,11 @@ GROUND_TRUTH_MARGIN_NS = 1_000_000_000
 IMAGE_HEAD_BYTES = 1024
 """Bytes of each image message the index pass reads: enough for every field before the pixels."""
 
-EARLY_STOP_LAG_NS = 2_000_000_000
-"""With ``max_frames``, the index pass stops this long (log time) after it has enough left images."""
+LOOKAHEAD_IMAGES = 16
+"""Images per side a one-pass iteration holds while their pairing is undecided. When one camera's messages
+lag the other's by more (in log time), the oldest payload is dropped and read again if it pairs."""
 
-SIDES = ("left", "right")
+SIDES = ("left", "right")  # by stream number: SIDES[LEFT], SIDES[RIGHT]
 
 
 # --------------------------------------------------------------------------------------------- topics
@@ -306,20 +311,7 @@ def _tf_baseline(static: list[StampedTransform], left_frame: str, right_frame: s
     return float(T_left_right[0, 0, 3]) if ok[0] else None
 
 
-# ------------------------------------------------------------------------------------------ index pass
-
-
-@dataclass
-class _Index:
-    """What the index pass learnt about the images of the window."""
-
-    stamps: dict[str, array]
-    duplicates: dict[str, int]
-    first: dict[str, ImageHead]
-    sizes: dict[str, tuple[int, int]]
-    gt_samples: list[StampedTransform]
-    tf_samples: list[StampedTransform]
-    stopped_early: bool = False
+# ------------------------------------------------------------------------------------------------ scan
 
 
 def _in_window(log_time: int, window: tuple[int | None, int | None]) -> bool:
@@ -335,57 +327,236 @@ def _read_window(plan: _Plan, window: tuple[int | None, int | None]) -> tuple[in
             None if end is None else end + GROUND_TRUTH_MARGIN_NS)
 
 
-def _index_pass(log: McapLog, plan: _Plan, window: tuple[int | None, int | None], start: _Start,
-                left_needed: int | None) -> _Index:
-    """Stamps of every image in the window (from image heads only) and the ground-truth messages around it."""
-    sides = plan.image_topics
-    index = _Index({s: array("q") for s in SIDES}, {s: 0 for s in SIDES}, start.first, start.sizes, [], [])
-    if len(index.first) < 2:
-        return index
-    enough_at: int | None = None
-    last_log_time: int | None = None
-    iterator = log.payloads(list(sides), *window, head_bytes=IMAGE_HEAD_BYTES)
-    for channel, log_time, payload in iterator:
-        side = sides[channel.topic]
-        head = read_image_head(payload, channel.schema_name, channel.topic, partial=True)
-        if not head.compressed or head.encoding:
+@dataclass
+class _Held:
+    """An image message in hand: its payload, the fields before its pixels, its channel and log time."""
+
+    payload: Any
+    head: ImageHead
+    channel: ChannelInfo
+    log_time: int
+
+
+class _Scan:
+    """One pass over the images of the window and the ground-truth messages around it.
+
+    Each image's header is checked (encoding, size, stamps increasing; a repeated stamp is counted in
+    ``duplicates`` and skipped), left and right are paired as their stamps arrive
+    (:class:`~model.data.stereo_pairing.StreamingPairer`), and every ``stride``-th pair is kept up to
+    ``max_frames``; the pass stops reading images at the last pair ``max_frames`` allows (``stopped_early``),
+    reading ground truth on for :data:`GROUND_TRUTH_MARGIN_NS` of log time.
+
+    With ``with_payloads`` the kept pairs come out of :meth:`kept_pairs` with their payloads, for decoding
+    in the same pass; an image waiting for its partner's decision is held in a look-ahead of
+    :data:`LOOKAHEAD_IMAGES` per side, and the oldest beyond that is read again if it pairs (``rereads``).
+    Without it only the fields before the pixels are read.
+
+    Attributes (complete once :meth:`kept_pairs` is exhausted):
+        pairer: the pairing, with the stamps of every image read (by side, in stream order).
+        kept: ``(left positions, right positions)`` of the kept pairs.
+        duplicates: images skipped per side for repeating the previous stamp.
+        gt_samples, tf_samples: transforms of the ground-truth topic (pose/odometry, or ``/tf``).
+    """
+
+    def __init__(self, log: McapLog, plan: _Plan, window: tuple[int | None, int | None],
+                 sizes: dict[str, tuple[int, int]], tolerance_ns: int, stride: int, max_frames: int | None,
+                 with_payloads: bool) -> None:
+        self.log, self.plan, self.window, self.sizes = log, plan, window, sizes
+        self.stride, self.max_frames, self.with_payloads = int(stride), max_frames, with_payloads
+        self.pairer = StreamingPairer(tolerance_ns)
+        self.kept = (array("q"), array("q"))
+        self.duplicates = {side: 0 for side in SIDES}
+        self.gt_samples: list[StampedTransform] = []
+        self.tf_samples: list[StampedTransform] = []
+        self.stopped_early = False
+        self.rereads = 0
+        self._pairs_seen = 0
+        self._held: tuple[dict[int, _Held], dict[int, _Held]] = ({}, {})  # position -> image with its payload
+        self._dropped: tuple[dict[int, int], dict[int, int]] = ({}, {})  # position -> log time, payload dropped
+        self._last_image_log_time: int | None = None
+        # Images each side will send, when the summary says and no window cuts them: a side that has sent
+        # them all has ended, and the other side's images need not wait for it (a camera that stopped).
+        self._expected = [sum(c.count for c in log.topic_channels(topic)) if window == (None, None)
+                          and all(c.count >= 0 for c in log.topic_channels(topic)) else None
+                          for topic in (plan.left.topic, plan.right.topic)]
+        self._received = [0, 0]
+
+    def kept_pairs(self) -> Iterator[tuple[int, int, _Held | None, _Held | None]]:
+        """``(left position, right position, left image, right image)`` of each kept pair as it is decided
+        (the images None without ``with_payloads``)."""
+        plan = self.plan
+        sides = {plan.left.topic: LEFT, plan.right.topic: RIGHT}
+        gt_topic = plan.ground_truth.topic if plan.ground_truth is not None else None
+        topics = list(sides) + ([gt_topic] if gt_topic is not None else [])
+        head_bytes = IMAGE_HEAD_BYTES if not self.with_payloads and gt_topic is None else None
+        samples = self.tf_samples if plan.gt_kind == "tf" else self.gt_samples
+        gt_end: int | None = None  # set when the frame limit is reached: ground truth is read up to here
+        iterator = self.log.payloads(topics, *_read_window(plan, self.window), head_bytes=head_bytes)
+        try:
+            for channel, log_time, payload in iterator:
+                if channel.topic == gt_topic:
+                    if gt_end is not None and log_time >= gt_end:
+                        break
+                    samples.extend(transforms_from_message(self.log.decode(channel, payload), channel.schema_name,
+                                                           channel.topic))
+                    continue
+                if gt_end is not None or not _in_window(log_time, self.window):
+                    continue
+                decided = self._add_image(sides[channel.topic], channel, log_time, payload, head_bytes is not None)
+                yield from self._take(decided)
+                if self._frame_limit_reached():
+                    self.stopped_early = True
+                    if gt_topic is None:
+                        break
+                    gt_end = (self._last_image_log_time or log_time) + GROUND_TRUTH_MARGIN_NS
+            else:
+                yield from self._take(self.pairer.finish())
+        finally:
+            iterator.close()
+            self._held, self._dropped = ({}, {}), ({}, {})
+
+    def _frame_limit_reached(self) -> bool:
+        return self.max_frames is not None and len(self.kept[LEFT]) >= self.max_frames
+
+    def _add_image(self, stream: int, channel: ChannelInfo, log_time: int, payload: Any,
+                   partial: bool) -> list[tuple[int, int]]:
+        side = SIDES[stream]
+        head = read_image_head(payload, channel.schema_name, channel.topic, partial=partial)
+        if not head.compressed or head.encoding:  # a cut Foxglove CompressedImage has its format after the data
             check_image_head(head, channel.topic)
-        if not head.compressed and (head.width, head.height) != index.sizes[side]:
-            w, h = index.sizes[side]
+        if not head.compressed and (head.width, head.height) != self.sizes[side]:
+            w, h = self.sizes[side]
             raise InputError(f"{channel.topic}: image size changes from {w}x{h} to {head.width}x{head.height} at "
                              f"stamp {head.stamp_ns} ns", code="size_mismatch")
-        stamps = index.stamps[side]
+        self._received[stream] += 1
+        expected = self._expected[stream]
+        if expected is not None and self._received[stream] > expected:
+            raise InputError(f"{self.log.path}: {channel.topic} has more messages than the log's summary counts "
+                             f"({expected}); the file is corrupt or changed", code="mcap_corrupt")
+        ended = self._received[stream] == expected
+        stamps = self.pairer.stamps[stream]
         if stamps and head.stamp_ns <= stamps[-1]:
-            if head.stamp_ns == stamps[-1]:
-                index.duplicates[side] += 1
-                continue
-            raise InputError(
-                f"{channel.topic}: header stamps go backwards at image {len(stamps) + index.duplicates[side]} "
-                f"({head.stamp_ns} ns after {stamps[-1]} ns); the log's stamps are not monotonic",
-                code="non_monotonic_stamps")
-        stamps.append(head.stamp_ns)
-        last_log_time = log_time
-        if left_needed is not None:
-            if enough_at is None and len(index.stamps["left"]) >= left_needed:
-                enough_at = log_time
-            if enough_at is not None and log_time > enough_at + EARLY_STOP_LAG_NS:
-                index.stopped_early = True
-                iterator.close()
-                break
-    if plan.ground_truth is not None:
-        start, end = _read_window(plan, window)
-        if index.stopped_early and last_log_time is not None:
-            end = last_log_time + GROUND_TRUTH_MARGIN_NS
-        samples = index.tf_samples if plan.gt_kind == "tf" else index.gt_samples
-        for channel, _, payload in log.payloads([plan.ground_truth.topic], start, end):
-            samples.extend(transforms_from_message(log.decode(channel, payload), channel.schema_name, channel.topic))
-    return index
+            if head.stamp_ns != stamps[-1]:
+                raise InputError(
+                    f"{channel.topic}: header stamps go backwards at image {len(stamps) + self.duplicates[side]} "
+                    f"({head.stamp_ns} ns after {stamps[-1]} ns); the log's stamps are not monotonic",
+                    code="non_monotonic_stamps")
+            self.duplicates[side] += 1
+            return self.pairer.end(stream) if ended else []
+        self._last_image_log_time = log_time
+        if self.with_payloads:
+            held = self._held[stream]
+            held[len(stamps)] = _Held(payload, head, channel, log_time)
+            if len(held) > LOOKAHEAD_IMAGES:  # drop the oldest payload; it is read again if it pairs
+                position = next(iter(held))
+                self._dropped[stream][position] = held.pop(position).log_time
+        decided = self.pairer.add(stream, head.stamp_ns)
+        return decided + self.pairer.end(stream) if ended else decided
+
+    def _take(self, decided: list[tuple[int, int]]) -> Iterator[tuple[int, int, _Held | None, _Held | None]]:
+        """Apply stride and frame limit to the decisions; release the images of the others."""
+        for i, j in decided:
+            keep = False
+            if i >= 0 and j >= 0:
+                keep = not self._frame_limit_reached() and self._pairs_seen % self.stride == 0
+                self._pairs_seen += 1
+            left, right = self._release(LEFT, i, keep), self._release(RIGHT, j, keep)
+            if keep:
+                self.kept[LEFT].append(i)
+                self.kept[RIGHT].append(j)
+                yield i, j, left, right
+
+    def _release(self, stream: int, position: int, keep: bool) -> _Held | None:
+        """Stop holding an image; with ``keep`` return it with its payload (read again if it was dropped)."""
+        if position < 0 or not self.with_payloads:
+            return None
+        image = self._held[stream].pop(position, None)
+        log_time = self._dropped[stream].pop(position, None)
+        if keep and image is None and log_time is not None:
+            image = self._read_again(stream, position, log_time)
+        return image if keep else None
+
+    def _read_again(self, stream: int, position: int, log_time: int) -> _Held:
+        """An image dropped from the look-ahead, found again by its log time and header stamp."""
+        self.rereads += 1
+        topic = (self.plan.left, self.plan.right)[stream].topic
+        stamp = self.pairer.stamps[stream][position]
+        for channel, _, payload in self.log.payloads([topic], log_time, log_time + 1):
+            head = read_image_head(payload, channel.schema_name, topic)
+            if head.stamp_ns == stamp:
+                return _Held(payload, head, channel, log_time)
+        raise InputError(f"{self.log.path}: the {topic} image at stamp {stamp} ns is missing now (did the file "
+                         "change?)", code="mcap_changed")
+
+
+@dataclass
+class _Pairs:
+    """What a complete scan found: the kept pairs, the diagnostics and the ground truth at the kept frames.
+
+    Attributes:
+        left_stamps, right_stamps: ``(N,)`` int64 header stamps of the kept pairs, nanoseconds.
+        frame_indices: ``(N,)`` int64 position of each kept left image among the window's left images.
+        info: the counts of :data:`PAIRING_INFO_KEYS` for ``StereoSequence.info``.
+        ground_truth, gt_info: the left camera's trajectory at the kept frames (or None) and how it was found.
+    """
+
+    left_stamps: np.ndarray
+    right_stamps: np.ndarray
+    frame_indices: np.ndarray
+    info: dict[str, Any]
+    ground_truth: Trajectory | None
+    gt_info: dict[str, Any] | None
+
+
+PAIRING_INFO_KEYS = ("images", "pairs", "frames", "unmatched", "unmatched_by_side", "dropped", "dropped_by_side",
+                     "duplicates", "max_pair_offset_s", "rate_hz", "index_stopped_early", "reread_images")
+"""``info`` entries that need a pass over the images (None until it has run: ``index_pass=False``)."""
+
+
+def _settle(scan: _Scan, pair_tolerance_s: float, static: list[StampedTransform], camera_frame: str,
+            gt_frames: tuple[str, str] | None) -> _Pairs:
+    """The outcome of a complete scan.
+
+    Raises:
+        InputError: no pairs, or explicitly requested ground truth that cannot be composed.
+    """
+    plan, log = scan.plan, scan.log
+    left_ns = np.frombuffer(scan.pairer.stamps[LEFT], dtype=np.int64)
+    right_ns = np.frombuffer(scan.pairer.stamps[RIGHT], dtype=np.int64)
+    if scan.pairer.pairs == 0:
+        closest = nearest_offset_ns(left_ns, right_ns)
+        raise InputError(
+            f"{log.path}: no stereo pairs: none of the {len(left_ns)} left images ({plan.left.topic}) and "
+            f"{len(right_ns)} right images ({plan.right.topic}) have header stamps within "
+            f"{pair_tolerance_s * 1e3:.3g} ms (closest: {closest / 1e6:.3g} ms); check the topics or pair_tolerance_s",
+            code="no_pairs")
+    kept_left = np.frombuffer(scan.kept[LEFT], dtype=np.int64).copy()
+    kept_right = np.frombuffer(scan.kept[RIGHT], dtype=np.int64)
+    left_stamps, right_stamps = left_ns[kept_left], right_ns[kept_right]
+    ground_truth, gt_info = _ground_truth(plan, scan, static, camera_frame, gt_frames, left_stamps, kept_left)
+    unmatched = {"left": scan.pairer.unmatched[LEFT], "right": scan.pairer.unmatched[RIGHT]}
+    dropped = {"left": count_dropped(left_ns), "right": count_dropped(right_ns)}
+    info = {
+        "images": {"left": int(len(left_ns)), "right": int(len(right_ns))},
+        "pairs": int(scan.pairer.pairs),
+        "frames": int(len(kept_left)),
+        "unmatched": int(sum(unmatched.values())),
+        "unmatched_by_side": unmatched,
+        "dropped": int(sum(dropped.values())),
+        "dropped_by_side": dropped,
+        "duplicates": dict(scan.duplicates),
+        "max_pair_offset_s": scan.pairer.max_offset_ns / 1e9,
+        "rate_hz": median_rate_hz(left_ns),
+        "index_stopped_early": scan.stopped_early,
+        "reread_images": scan.rereads,
+    }
+    return _Pairs(left_stamps, right_stamps, kept_left, info, ground_truth, gt_info)
 
 
 # ---------------------------------------------------------------------------------------- ground truth
 
 
-def _ground_truth(plan: _Plan, index: _Index, static: list[StampedTransform], camera_frame: str,
+def _ground_truth(plan: _Plan, scan: _Scan, static: list[StampedTransform], camera_frame: str,
                   gt_frames: tuple[str, str] | None, stamps_ns: np.ndarray,
                   frame_indices: np.ndarray) -> tuple[Trajectory | None, dict[str, Any] | None]:
     """The left camera's ``T_world_cam`` at ``stamps_ns`` from the chosen ground-truth source."""
@@ -404,7 +575,7 @@ def _ground_truth(plan: _Plan, index: _Index, static: list[StampedTransform], ca
 
     tree = _static_tree(static)
     if plan.gt_kind == "tf":
-        for sample in index.tf_samples:
+        for sample in scan.tf_samples:
             tree.add(sample)
         if gt_frames is not None:
             world, child = (normalise_frame(f) for f in gt_frames)
@@ -423,7 +594,7 @@ def _ground_truth(plan: _Plan, index: _Index, static: list[StampedTransform], ca
             if not tree.has_dynamic_between(world, camera_frame):
                 return refuse(f"no moving transform links {camera_frame!r} to its root {world!r}")
     else:
-        samples = index.gt_samples
+        samples = scan.gt_samples
         if not samples:
             return refuse("no messages in the time window")
         world = normalise_frame(gt_frames[0]) if gt_frames else (samples[0].parent or "world")
@@ -471,34 +642,49 @@ def _trajectory_or_none(T_world_cam: np.ndarray, valid: np.ndarray, stamps_ns: n
 # --------------------------------------------------------------------------------------------- frames
 
 
-@dataclass
-class _FramePlan:
-    """What an iteration needs: the kept pairs' stamps and indices, the topics, window and rectifiers."""
+class _Frames:
+    """The sequence's ``open_frames``: the kept pairs decoded (and rectified) in order.
 
-    log: McapLog
-    plan: _Plan
-    window: tuple[int | None, int | None]
-    left_stamps: np.ndarray
-    right_stamps: np.ndarray
-    frame_indices: np.ndarray
-    size: tuple[int, int]
-    rectifiers: tuple[Rectifier | None, Rectifier | None]
+    Once the kept pairs are known (``pairs``: from the index pass at open, or from a first complete
+    iteration), an iteration reads the image topics of the window and decodes the images whose stamps are
+    kept. Before that, an iteration is the one pass of ``new_scan``: it pairs while it decodes, and when it
+    completes it fills in ``sequence`` (``length``, ``ground_truth`` and the :data:`PAIRING_INFO_KEYS` of
+    ``info``) through ``settle``.
+    """
 
-    def __call__(self):
-        return self.frames()
+    def __init__(self, log: McapLog, plan: _Plan, window: tuple[int | None, int | None], size: tuple[int, int],
+                 rectifiers: tuple[Rectifier | None, Rectifier | None], new_scan: Callable[[], _Scan],
+                 settle: Callable[[_Scan], _Pairs], pairs: _Pairs | None) -> None:
+        self.log, self.plan, self.window, self.size, self.rectifiers = log, plan, window, size, rectifiers
+        self.new_scan, self.settle, self.pairs = new_scan, settle, pairs
+        self.sequence: StereoSequence | None = None
 
-    def frames(self):
-        """Yield the kept pairs as :class:`StereoFrame` in index order."""
-        n = len(self.frame_indices)
+    def __call__(self) -> Iterator[StereoFrame]:
+        return self._kept_frames(self.pairs) if self.pairs is not None else self._one_pass()
+
+    def _one_pass(self) -> Iterator[StereoFrame]:
+        scan = self.new_scan()
+        for i, _, left, right in scan.kept_pairs():
+            assert left is not None and right is not None
+            yield StereoFrame(i, left.head.stamp_ns / 1e9, self._image(left, 0), self._image(right, 1))
+        pairs = self.settle(scan)
+        if self.pairs is None:
+            self.pairs = pairs
+            if self.sequence is not None:
+                self.sequence.length = len(pairs.frame_indices)
+                self.sequence.ground_truth = pairs.ground_truth
+                _record_pairs(self.sequence.info, pairs, self.plan)
+
+    def _kept_frames(self, pairs: _Pairs) -> Iterator[StereoFrame]:
+        n = len(pairs.frame_indices)
         if n == 0:
             return
         sides = self.plan.image_topics
-        needed = {"left": self.left_stamps, "right": self.right_stamps}
+        needed = {"left": pairs.left_stamps, "right": pairs.right_stamps}
         used = {side: np.zeros(n, dtype=bool) for side in SIDES}
         pending: dict[int, list[Any]] = {}
         next_pos = 0
-        read_start, read_end = self.window
-        for channel, _, payload in self.log.payloads(list(sides), read_start, read_end):
+        for channel, log_time, payload in self.log.payloads(list(sides), *self.window):
             side = sides[channel.topic]
             head = read_image_head(payload, channel.schema_name, channel.topic)
             stamps = needed[side]
@@ -507,10 +693,10 @@ class _FramePlan:
                 continue
             used[side][k] = True
             slot = pending.setdefault(k, [None, None])
-            slot[0 if side == "left" else 1] = (payload, head, channel.topic)
+            slot[0 if side == "left" else 1] = _Held(payload, head, channel, log_time)
             while next_pos in pending and None not in pending[next_pos]:
                 left, right = pending.pop(next_pos)
-                yield StereoFrame(int(self.frame_indices[next_pos]), int(self.left_stamps[next_pos]) / 1e9,
+                yield StereoFrame(int(pairs.frame_indices[next_pos]), int(pairs.left_stamps[next_pos]) / 1e9,
                                   self._image(left, 0), self._image(right, 1))
                 next_pos += 1
                 if next_pos == n:
@@ -518,14 +704,21 @@ class _FramePlan:
         raise InputError(f"{self.log.path}: {n - next_pos} of the {n} stereo pairs found when the log was opened are "
                          "missing now (did the file change?)", code="mcap_changed")
 
-    def _image(self, item: tuple[bytes, ImageHead, str], which: int) -> np.ndarray:
-        data, head, topic = item
-        image = decode_image(data, head, topic)
-        if image.shape[1::-1] != self.size:
-            raise InputError(f"{topic}: image at stamp {head.stamp_ns} ns is {image.shape[1]}x{image.shape[0]}, "
-                             f"expected {self.size[0]}x{self.size[1]}", code="size_mismatch")
+    def _image(self, image: _Held, which: int) -> np.ndarray:
+        pixels = decode_image(image.payload, image.head, image.channel.topic)
+        if pixels.shape[1::-1] != self.size:
+            raise InputError(f"{image.channel.topic}: image at stamp {image.head.stamp_ns} ns is {pixels.shape[1]}x"
+                             f"{pixels.shape[0]}, expected {self.size[0]}x{self.size[1]}", code="size_mismatch")
         rectifier = self.rectifiers[which]
-        return image if rectifier is None else rectifier(image)
+        return pixels if rectifier is None else rectifier(pixels)
+
+
+def _record_pairs(info: dict[str, Any], pairs: _Pairs, plan: _Plan) -> None:
+    """Write what a complete scan found into a sequence's ``info``."""
+    info.update(pairs.info)
+    info["ground_truth"] = pairs.gt_info
+    used = pairs.ground_truth is not None and plan.ground_truth is not None
+    info["topics"]["ground_truth"] = plan.ground_truth.topic if used else None
 
 
 # ----------------------------------------------------------------------------------------------- open
@@ -554,7 +747,7 @@ def open_mcap(path: str | os.PathLike, *, left_topic: str | None = None, right_t
               ground_truth_topic: str | None = None, gt_frames: tuple[str, str] | None = None,
               calibration: StereoCalibration | None = None, pair_tolerance_s: float = 0.005, stride: int = 1,
               start_s: float | None = None, end_s: float | None = None, max_frames: int | None = None,
-              rectify: bool | None = None) -> StereoSequence:
+              rectify: bool | None = None, index_pass: bool = True) -> StereoSequence:
     """Open a stereo MCAP log as a streaming sequence (see the module docstring for the conventions).
 
     Args:
@@ -570,14 +763,22 @@ def open_mcap(path: str | os.PathLike, *, left_topic: str | None = None, right_t
         pair_tolerance_s: the largest left/right header stamp difference of a pair, seconds.
         stride: keep every ``stride``-th pair, starting with the first.
         start_s, end_s: time window in seconds after the first message of the log (log time).
-        max_frames: keep at most this many pairs (the index pass then stops early).
+        max_frames: keep at most this many pairs (the pass over the images then stops at the last one).
         rectify: True always remaps with the log's calibration, False never, None when the images are raw
             and the calibration has distortion, a rotation or ``K != P`` (topics named ``*rect*`` are taken as
             rectified).
+        index_pass: True pairs the images at open (a pass that reads every image's header), so ``length``,
+            ``ground_truth`` and the counts in ``info`` are known before the first frame (``tgvo inspect``).
+            False skips it: the first iteration pairs while it decodes, one pass over the log (what a job
+            does); until it completes, ``length`` and ``ground_truth`` are None and the counts in ``info``
+            (:data:`PAIRING_INFO_KEYS`) are None, and it fills them in when it does. Pairs and frames are the
+            same either way; without the index pass, stamps going backwards and a log without pairs are
+            reported by that first iteration instead of at open.
 
     Returns:
-        A :class:`StereoSequence` with ``length`` known, ``ground_truth`` when found, and ``info`` holding the
-        topics chosen, ``pairs``, ``unmatched``, ``dropped``, ``duplicates``, calibration facts, salvage notes.
+        A :class:`StereoSequence` with ``length`` (see ``index_pass``), ``ground_truth`` when found, and
+        ``info`` holding the topics chosen, ``pairs``, ``unmatched``, ``dropped``, ``duplicates``, calibration
+        facts, salvage notes.
 
     Raises:
         InputError: not an MCAP file, no usable stereo topics, no calibration, bad baseline, size mismatch,
@@ -597,40 +798,17 @@ def open_mcap(path: str | os.PathLike, *, left_topic: str | None = None, right_t
     static = start.static
     cameras = (start.cameras["left"], start.cameras["right"]) if calibration is None else None
 
-    left_needed = None if max_frames is None else int(1.2 * stride * max_frames) + 10
-    index = _index_pass(log, plan, window, start, left_needed)
-    tolerance_ns = int(round(pair_tolerance_s * 1e9))
-    left_ns = np.frombuffer(index.stamps["left"], dtype=np.int64)
-    right_ns = np.frombuffer(index.stamps["right"], dtype=np.int64)
-    pairing = pair_by_stamp(left_ns, right_ns, tolerance_ns)
-    kept = np.arange(0, len(pairing.left), stride)
-    if max_frames is not None and index.stopped_early and len(kept) < max_frames:
-        index = _index_pass(log, plan, window, start, None)  # too many unmatched images: read the whole window
-        left_ns = np.frombuffer(index.stamps["left"], dtype=np.int64)
-        right_ns = np.frombuffer(index.stamps["right"], dtype=np.int64)
-        pairing = pair_by_stamp(left_ns, right_ns, tolerance_ns)
-        kept = np.arange(0, len(pairing.left), stride)
-    if max_frames is not None:
-        kept = kept[:max_frames]
-
     for side, topic in (("left", plan.left.topic), ("right", plan.right.topic)):
-        if side not in index.first:
+        if side not in start.first:
             where = "in the time window" if start_s is not None or end_s is not None else "in the log"
             raise InputError(f"{log.path}: no {side} images on {topic} {where}" + _salvage_suffix(log),
                              code="no_images")
-    if len(pairing.left) == 0:
-        closest = nearest_offset_ns(left_ns, right_ns)
-        raise InputError(
-            f"{log.path}: no stereo pairs: none of the {len(left_ns)} left images ({plan.left.topic}) and "
-            f"{len(right_ns)} right images ({plan.right.topic}) have header stamps within "
-            f"{pair_tolerance_s * 1e3:.3g} ms (closest: {closest / 1e6:.3g} ms); check the topics or pair_tolerance_s",
-            code="no_pairs")
-    if index.sizes["left"] != index.sizes["right"]:
-        (lw, lh), (rw, rh) = index.sizes["left"], index.sizes["right"]
+    if start.sizes["left"] != start.sizes["right"]:
+        (lw, lh), (rw, rh) = start.sizes["left"], start.sizes["right"]
         raise InputError(f"{log.path}: left images ({plan.left.topic}) are {lw}x{lh} but right images "
                          f"({plan.right.topic}) are {rw}x{rh}", code="size_mismatch")
-    width, height = index.sizes["left"]
-    camera_frame = index.first["left"].frame_id or (cameras[0].frame_id if cameras else "")
+    width, height = start.sizes["left"]
+    camera_frame = start.first["left"].frame_id or (cameras[0].frame_id if cameras else "")
     camera_frame = normalise_frame(camera_frame)
 
     rectifiers: tuple[Rectifier | None, Rectifier | None] = (None, None)
@@ -645,8 +823,8 @@ def open_mcap(path: str | os.PathLike, *, left_topic: str | None = None, right_t
             if (camera.width, camera.height) != (width, height):
                 raise InputError(f"{topic}: calibration is for {camera.width}x{camera.height} images but the images "
                                  f"are {width}x{height} (binning and ROI are not supported)", code="size_mismatch")
-        right_frame = normalise_frame(index.first["right"].frame_id or cameras[1].frame_id)
-        left_frame = normalise_frame(index.first["left"].frame_id or cameras[0].frame_id)
+        right_frame = normalise_frame(start.first["right"].frame_id or cameras[1].frame_id)
+        left_frame = normalise_frame(start.first["left"].frame_id or cameras[0].frame_id)
         rectified: RectifiedStereo = rectified_stereo(
             cameras[0], cameras[1], topics=(plan.left_info.topic, plan.right_info.topic), rectify=rectify,
             already_rectified="rect" in plan.left.topic.lower(),
@@ -655,13 +833,21 @@ def open_mcap(path: str | os.PathLike, *, left_topic: str | None = None, right_t
         calibration_info = rectified.info
         rectifiers = (rectified.left, rectified.right)
 
-    kept_left = pairing.left[kept]
-    stamps_ns = left_ns[kept_left]
-    frame_indices = kept_left.astype(np.int64)
-    ground_truth, gt_info = _ground_truth(plan, index, static, camera_frame, gt_frames, stamps_ns, frame_indices)
+    tolerance_ns = int(round(pair_tolerance_s * 1e9))
 
-    unmatched = {"left": pairing.unmatched_left, "right": pairing.unmatched_right}
-    dropped = {"left": count_dropped(left_ns), "right": count_dropped(right_ns)}
+    def new_scan(with_payloads: bool) -> _Scan:
+        return _Scan(log, plan, window, start.sizes, tolerance_ns, stride, max_frames, with_payloads)
+
+    def settle(scan: _Scan) -> _Pairs:
+        return _settle(scan, pair_tolerance_s, static, camera_frame, gt_frames)
+
+    pairs: _Pairs | None = None
+    if index_pass:
+        scan = new_scan(with_payloads=False)
+        for _ in scan.kept_pairs():
+            pass
+        pairs = settle(scan)
+
     info: dict[str, Any] = {
         "source": "mcap",
         "path": str(log.path),
@@ -670,38 +856,35 @@ def open_mcap(path: str | os.PathLike, *, left_topic: str | None = None, right_t
             "left": plan.left.topic, "right": plan.right.topic,
             "left_info": plan.left_info.topic if plan.left_info else None,
             "right_info": plan.right_info.topic if plan.right_info else None,
-            "ground_truth": plan.ground_truth.topic if ground_truth is not None and plan.ground_truth else None,
+            "ground_truth": None,
             "tf_static": [c.topic for c in plan.tf_static],
         },
         "topic_choice": plan.choice,
-        "images": {"left": int(len(left_ns)), "right": int(len(right_ns))},
-        "pairs": int(len(pairing.left)),
-        "frames": int(len(kept)),
-        "unmatched": int(sum(unmatched.values())),
-        "unmatched_by_side": unmatched,
-        "dropped": int(sum(dropped.values())),
-        "dropped_by_side": dropped,
-        "duplicates": dict(index.duplicates),
+        "index_pass": bool(index_pass),
+        **{key: None for key in PAIRING_INFO_KEYS},
         "pair_tolerance_s": float(pair_tolerance_s),
-        "max_pair_offset_s": pairing.max_offset_ns / 1e9,
-        "rate_hz": median_rate_hz(left_ns),
         "stride": int(stride),
         "max_frames": None if max_frames is None else int(max_frames),
         "window_s": None if start_s is None and end_s is None else [start_s, end_s],
-        "index_stopped_early": index.stopped_early,
         "image_size": [int(width), int(height)],
-        "encodings": {"left": index.first["left"].encoding, "right": index.first["right"].encoding},
+        "encodings": {"left": start.first["left"].encoding, "right": start.first["right"].encoding},
         "camera_frame": camera_frame,
         "calibration": calibration_info,
         "baseline_m": float(calibration.baseline_m),
-        "ground_truth": gt_info,
+        "ground_truth": None,
         "salvage": log.salvage,
         "notes": notes,
     }
-    frame_plan = _FramePlan(log, plan, window, left_ns[kept_left].copy(), right_ns[pairing.right[kept]].copy(),
-                            frame_indices, (int(width), int(height)), rectifiers)
-    return StereoSequence(calibration=calibration, open_frames=frame_plan, length=int(len(kept)),
-                          ground_truth=ground_truth, name=Path(path).stem, info=info)
+    if pairs is not None:
+        _record_pairs(info, pairs, plan)
+    frames = _Frames(log, plan, window, (int(width), int(height)), rectifiers, lambda: new_scan(with_payloads=True),
+                     settle, pairs)
+    sequence = StereoSequence(calibration=calibration, open_frames=frames,
+                              length=None if pairs is None else len(pairs.frame_indices),
+                              ground_truth=None if pairs is None else pairs.ground_truth, name=Path(path).stem,
+                              info=info)
+    frames.sequence = sequence
+    return sequence
 
 
 # -------------------------------------------------------------------------------------------- inspect
