@@ -14,42 +14,15 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import time
 from pathlib import Path
 from typing import Optional
 
 import typer
 
+from model.synthetic.cache import cached_synthetic_sequence
+
 DEFAULT_CACHE = Path("/tmp/tgvo-cache")
-
-
-def cached_synthetic_sequence(cache_dir: Path, preset: str, seed: int, frames: int,
-                              size: tuple[int, int] | None = None, stops: str = "none", show_progress: bool = True):
-    """A synthetic sequence rendered once into ``cache_dir`` (folder layout) and read back from there.
-
-    The cache folder is named after the arguments; a half-written folder never counts (it is rendered
-    into a temporary sibling and renamed when complete). ``size`` is ``(H, W)`` pixels or None for the
-    preset's own size. Returns a streaming :class:`~model.sequence.StereoSequence` with ground truth.
-    """
-    from tqdm import tqdm
-
-    from model.data.folder import read_folder_sequence, write_folder_sequence
-    from model.synthetic import make_sequence
-
-    size_tag = "native" if size is None else f"{size[1]}x{size[0]}"
-    stops_tag = "".join(ch if ch.isalnum() else "_" for ch in str(stops))
-    folder = Path(cache_dir) / f"{preset}-seed{seed}-{size_tag}-n{frames}-stops_{stops_tag}"
-    if not (folder / "times.txt").is_file():
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        tmp = folder.with_name(folder.name + f".tmp{os.getpid()}")
-        shutil.rmtree(tmp, ignore_errors=True)
-        sequence = make_sequence(preset=preset, frames=frames, seed=seed, size=size, stops=stops)
-        with tqdm(total=frames, desc=f"rendering {folder.name}", unit="pair", disable=not show_progress) as bar:
-            write_folder_sequence(sequence, tmp, progress=lambda done, total: bar.update(done - bar.n))
-        shutil.rmtree(folder, ignore_errors=True)
-        os.replace(tmp, folder)
-    return read_folder_sequence(folder)
 
 
 def _in_memory(sequence):
