@@ -40,6 +40,18 @@ def sinusoidal_position_encoding(length: int, d_model: int, like: torch.Tensor) 
     return pe.to(like.dtype)
 
 
+def make_df_groups(left_disparity: torch.Tensor, flow: torch.Tensor, max_disp: float,
+                   flow_scale_px: float) -> torch.Tensor:
+    """DF-Groups of a window: ``left_disparity (B,n,1,H,W)`` (width-normalised, DepthNet's left channel) and
+    forward flows ``flow (B,n-1,2,H,W)`` pixels -> ``(B,n-1,4,H,W)``, each channel brought to about unit range
+    (disparities divided by ``max_disp``, flows by ``flow_scale_px``)."""
+    if left_disparity.ndim != 5 or flow.ndim != 5 or flow.shape[1] != left_disparity.shape[1] - 1:
+        raise ValueError(f"DF-Groups need disparities (B,n,1,H,W) and flows (B,n-1,2,H,W), got "
+                         f"{tuple(left_disparity.shape)} and {tuple(flow.shape)}")
+    return torch.cat([left_disparity[:, :-1] / max_disp, left_disparity[:, 1:] / max_disp, flow / flow_scale_px],
+                     dim=2)
+
+
 class TAPE(nn.Module):
     """DF-Groups ``(B,N,4,H,W)`` -> poses ``(B,N,6)`` of ``T_t_t1`` for each group.
 

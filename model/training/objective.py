@@ -31,6 +31,7 @@ from model.losses import (disparity_regularisation, edge_aware_smoothness, left_
                           photometric_error, pose_consistency)
 from model.networks.depth_net import disparity_to_depth
 from model.networks.framework import VOFramework, flow_scale_px
+from model.networks.tape import make_df_groups
 from model.training.config import LossConfig
 from model.warping import resize_flow, warp_by_disparity, warp_by_flow, warp_by_pose
 
@@ -200,10 +201,8 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
         poses = out.pose[:fwd].reshape(b, pairs, 6)
         if net.tape is not None:
             flow = out.flows[0] if out.flows is not None else out.initial_flow
-            max_disp = net.config.depth.max_disp
-            d0 = left_disps[0]
-            groups = torch.cat([d0[:, :-1] / max_disp, d0[:, 1:] / max_disp,
-                                flow[:fwd].reshape(b, pairs, 2, h, w) / flow_scale_px(net.config)], dim=2)
+            groups = make_df_groups(left_disps[0], flow[:fwd].reshape(b, pairs, 2, h, w).float(),
+                                    net.config.depth.max_disp, flow_scale_px(net.config))
             tape_poses = net.tape(groups).float()
             terms["pose_consistency"] = pose_consistency(tape_poses, poses.float(), cfg.pose_consistency_reduction)
             weight = pc_factor * cfg.pose_consistency_weight(net.config.ablation)

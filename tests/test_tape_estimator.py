@@ -1,0 +1,98 @@
+"""TapeEstimator: TAPE's own poses over consecutive windows, each pair predicted exactly once."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from model.checkpoint import save_checkpoint
+from model.errors import InputError
+from model.networks.framework import VOFramework, flow_scale_px
+from model.networks.tape import make_df_groups
+from model.sequence import StereoSequence
+from model.tape_estimator import TapeEstimator
+from model.training.config import DataConfig, TrainConfig
+from model.training.data import resize_rgb
+from tests import plane_scene as ps
+from tests.test_networks import tiny_model_config
+
+H, W = 64, 160
+WINDOW = 3
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    torch.manual_seed(5)
+    config = TrainConfig(preset="test", model=tiny_model_config(H, W), data=DataConfig(window=WINDOW))
+    net = VOFramework(config.model)
+    net.tape.out.bias.data = torch.tensor([0.01, -0.02, 0.015, 0.05, -0.02, 0.4])  # visible, non-zero motions
+    path = tmp_path_factory.mktemp("tape") / "model.ckpt"
+    save_checkpoint(path, net, config)
+    return path, net.eval()
+
+
+def _first(seq: StereoSequence, n: int) -> StereoSequence:
+    frames = list(seq)[:n]
+    return StereoSequence(seq.calibration, lambda: iter(frames), n, None, f"first{n}")
+
+
+@torch.no_grad()
+def _direct_window(net: VOFramework, frames, K: torch.Tensor) -> np.ndarray:
+    """TAPE's poses ``(n-1,6)`` for one window, computed here independently of the estimator."""
+    x = torch.stack([torch.from_numpy(resize_rgb(f.left, W, H).copy()).permute(2, 0, 1).float() / 255.0
+                     for f in frames])
+    disparity = net.depth_net(x)[0][:, :1]
+    out = net.pose_net(x[:-1], x[1:], K.expand(len(frames) - 1, 3, 3), need_flow=True)
+    groups = make_df_groups(disparity[None], out.flows[0][None], net.config.depth.max_disp,
+                            flow_scale_px(net.config))
+    return net.tape(groups)[0].numpy()
+
+
+@pytest.mark.parametrize("n", [2, 3, 4, 5, 6, 8])
+def test_every_pair_is_predicted_once_by_the_window_that_covers_it(checkpoint, n):
+    path, net = checkpoint
+    seq = _first(ps.sequence(frames=8, width=200, height=80), n)
+    result = TapeEstimator(path, device="cpu", hold_stationary=False).estimate(seq)
+    assert len(result.trajectory) == n
+    raw = np.array([f["raw_pose"] for f in result.frames[1:]])
+    assert raw.shape == (n - 1, 6)
+    frames = list(seq)
+    K = torch.tensor(seq.calibration.scaled_to(W, H).K, dtype=torch.float32)
+    expected = []
+    start = 0
+    while start + WINDOW <= n:  # full windows share their first frame with the previous window's last
+        expected.extend(_direct_window(net, frames[start:start + WINDOW], K))
+        start += WINDOW - 1
+    remaining = n - 1 - len(expected)
+    if remaining:  # the rest comes from the window that ends at the last frame (or all frames)
+        expected.extend(_direct_window(net, frames[-WINDOW:] if n >= WINDOW else frames, K)[-remaining:])
+    np.testing.assert_allclose(raw, np.array(expected), atol=1e-5)
+    # the integrated trajectory is the product of the predicted steps
+    from model.geometry import pose_vector_to_matrix
+
+    T = np.eye(4)
+    for vector in raw:
+        T = T @ pose_vector_to_matrix(vector)
+    np.testing.assert_allclose(result.trajectory.T_world_cam[-1], T, atol=1e-9)
+
+
+def test_a_checkpoint_without_tape_is_refused_by_name(tmp_path):
+    config = TrainConfig(preset="test", model=tiny_model_config(H, W, tape=False))
+    path = tmp_path / "no_tape.ckpt"
+    save_checkpoint(path, VOFramework(config.model), config)
+    with pytest.raises(InputError, match="without TAPE"):
+        TapeEstimator(path, device="cpu").estimate(ps.sequence(frames=3, width=200, height=80))
+
+
+def test_stationary_frames_are_held(checkpoint):
+    path, _ = checkpoint
+    still = ps.sequence(frames=1, width=200, height=80)
+    frame = next(iter(still))
+    from model.sequence import StereoFrame
+
+    frames = [StereoFrame(i, i / 10.0, frame.left.copy(), frame.right.copy()) for i in range(5)]
+    seq = StereoSequence(still.calibration, lambda: iter(frames), 5, None, "still")
+    result = TapeEstimator(path, device="cpu").estimate(seq)
+    assert all(f["stationary"] for f in result.frames[1:])
+    np.testing.assert_allclose(result.trajectory.T_world_cam[-1], np.eye(4))
