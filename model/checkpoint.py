@@ -129,3 +129,18 @@ def load_framework(path: str | os.PathLike, parts: Iterable[str] = ("depth", "po
 def load_checkpoint_config(path: str | os.PathLike) -> TrainConfig:
     """The :class:`TrainConfig` a checkpoint file was trained with (reads the file, builds no network)."""
     return checkpoint_config(read_checkpoint(path), path)
+
+
+def export_checkpoint(source: str | os.PathLike, destination: str | os.PathLike,
+                      info: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Write an inference copy of a training checkpoint: the same weights, config and step, without the
+    optimiser and RNG state (a third of the size), ``info`` merged into its info block. Returns that block."""
+    payload = read_checkpoint(source)
+    config = checkpoint_config(payload, source)
+    VOFramework(config.model)  # a config that no longer builds fails here, not in a user's job
+    exported = {**payload, "optimizer": None, "rng": None,
+                "info": {**payload.get("info", {}), **(info or {}), "exported_from_step": int(payload["step"])}}
+    buffer = io.BytesIO()
+    torch.save(exported, buffer)
+    atomic_write_bytes(destination, buffer.getvalue())
+    return exported["info"]

@@ -105,3 +105,22 @@ def test_files_that_are_not_checkpoints(tmp_path, saved):
     torch.save(future, tmp_path / "future.ckpt")
     with pytest.raises(InputError, match="format version 2 is not supported"):
         read_checkpoint(tmp_path / "future.ckpt")
+
+
+def test_export_drops_the_training_state_and_keeps_the_model(saved, tmp_path):
+    from model.checkpoint import export_checkpoint
+
+    path, net, config = saved
+    optimizer = torch.optim.Adam(net.parameters())
+    net.pose_net(*_inputs(net), need_flow=False).pose.sum().backward()
+    optimizer.step()
+    save_checkpoint(path, net, config, step=5, optimizer_state=optimizer.state_dict(), rng_state={"torch": [1]})
+    exported = tmp_path / "export.ckpt"
+    info = export_checkpoint(path, exported, {"data": "unit test"})
+    assert info["data"] == "unit test" and info["exported_from_step"] == 5
+    payload = read_checkpoint(exported)
+    assert payload["optimizer"] is None and payload["rng"] is None
+    assert exported.stat().st_size < path.stat().st_size
+    loaded, loaded_config, _ = load_framework(exported, ("pose",))
+    assert loaded_config == config
+    torch.testing.assert_close(_pose(loaded), _pose(net))

@@ -1,4 +1,5 @@
-"""``tgvo train`` (train the learned model) and ``tgvo bench model`` (its compute and speed).
+"""``tgvo train`` (train the learned model), ``tgvo export`` (its inference copy) and ``tgvo bench model``
+(its compute and speed).
 
 ``tgvo train --config cpu --data PATH [--data PATH ...] --out DIR`` trains with the named preset and
 leaves ``DIR/last.ckpt``, ``DIR/config.json`` and ``DIR/train_log.jsonl``; ``--resume DIR/last.ckpt``
@@ -21,7 +22,7 @@ USAGE_ERROR = 2
 
 
 def register(app: typer.Typer, bench: typer.Typer) -> None:
-    """Add ``tgvo train`` and ``tgvo bench model``."""
+    """Add ``tgvo train``, ``tgvo export`` and ``tgvo bench model``."""
 
     @app.command("train")
     def train(
@@ -81,6 +82,30 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             bar.close()
         typer.echo(json.dumps({"checkpoint": str(result.checkpoint), "log": str(result.log), "steps": result.steps,
                                "last": result.last_terms}))
+
+    @app.command("export")
+    def export(
+        checkpoint: Path = typer.Argument(..., help="a training checkpoint (e.g. RUN/last.ckpt)"),
+        out: Path = typer.Option(..., "--out", help="where the inference checkpoint goes"),
+        note: list[str] = typer.Option([], "--info", help="KEY=VALUE stored in the checkpoint's info (repeat)"),
+    ) -> None:
+        """Copy a trained checkpoint without its optimiser and RNG state (what jobs load)."""
+        from model.checkpoint import export_checkpoint
+        from model.errors import InputError
+
+        info = {}
+        for item in note:
+            key, sep, value = item.partition("=")
+            if not sep or not key:
+                typer.echo(f"error: --info {item!r} is not KEY=VALUE", err=True)
+                raise typer.Exit(USAGE_ERROR)
+            info[key] = value
+        try:
+            written = export_checkpoint(checkpoint, out, info)
+        except InputError as exc:
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(USAGE_ERROR) from None
+        typer.echo(json.dumps({"checkpoint": str(out), "bytes": out.stat().st_size, "info": written}))
 
     @bench.command("model")
     def bench_model_cmd(
