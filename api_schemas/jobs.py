@@ -10,7 +10,7 @@ from __future__ import annotations
 from datetime import datetime
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from api_schemas.reports import EvaluationReport
 
@@ -56,13 +56,43 @@ class CalibrationOverride(_Strict):
         return self
 
 
+CHECKPOINT_NAME_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,127}$"
+"""What a tenant's checkpoint name may look like (the worker's resolver accepts the same names)."""
+
+
 class FinetuneParams(_Strict):
-    """Self-supervised fine-tuning on a fraction of the job's own frames before inference (learned only)."""
+    """Self-supervised fine-tuning on a fraction of the job's own frames before inference (learned only).
+
+    The service keeps the adapted model as the job's ``finetuned.ckpt`` artifact and registers it as a
+    checkpoint of the job's tenant, named ``save_as`` or ``job-<job id>``, which later jobs of that tenant
+    (and only that tenant) can give as ``checkpoint``. A name already in use is replaced.
+    """
 
     enabled: bool = False
     fraction: float = Field(0.2, gt=0, le=1.0, description="share of frames used, as evenly spread snippets")
     steps: int = Field(200, ge=1, le=100_000)
-    time_limit_s: float | None = Field(None, gt=0, description="stop fine-tuning after this many seconds")
+    time_limit_s: float | None = Field(
+        None, gt=0, description="stop fine-tuning after this many seconds (the service's own limit may be lower)")
+    save_as: str | None = Field(
+        None, max_length=128, pattern=CHECKPOINT_NAME_PATTERN,
+        description="name of the adapted checkpoint among this tenant's checkpoints (default: job-<job id>)")
+
+    @field_validator("save_as")
+    @classmethod
+    def _usable_name(cls, name: str | None) -> str | None:
+        if name is None:
+            return None
+        stem = name[: -len(".ckpt")] if name.endswith(".ckpt") else name  # as the resolver reads a name
+        if not stem or stem == "default" or ".." in stem:
+            raise ValueError(f"{name!r} is not a usable checkpoint name ('default', '..' and '.ckpt' alone are "
+                             "reserved)")
+        return stem
+
+    @model_validator(mode="after")
+    def _name_needs_finetuning(self) -> "FinetuneParams":
+        if self.save_as is not None and not self.enabled:
+            raise ValueError("save_as names the fine-tuned checkpoint: it needs finetune.enabled")
+        return self
 
 
 class OutputParams(_Strict):
@@ -126,6 +156,21 @@ class DisagreementSummary(BaseModel):
     max_rotation_deg: float | None = Field(None, description="largest rotation disagreement, degrees")
 
 
+class FinetuneSummary(BaseModel):
+    """What fine-tuning did in a job (the full detail is ``report.json``'s ``finetune``)."""
+
+    checkpoint: str | None = Field(
+        None, description="name a later job of this tenant gives as 'checkpoint' to use the adapted model")
+    steps: int = Field(ge=0, description="steps asked for")
+    steps_done: int = Field(ge=0, description="steps run (fewer when the time limit stopped it)")
+    stopped_by: str = Field(description="'steps' or 'time_limit'")
+    frames_used: int = Field(ge=0, description="frames fine-tuned on")
+    snippets: int = Field(ge=0, description="evenly spread runs of consecutive frames those frames form")
+    seconds: float = Field(ge=0, description="wall-clock time of fine-tuning, reading the frames included")
+    loss_first: float | None = Field(None, description="mean training loss over the first steps")
+    loss_last: float | None = Field(None, description="mean training loss over the last steps")
+
+
 class JobSummary(BaseModel):
     """The headline numbers of a finished job (also the ``summary`` of ``report.json``)."""
 
@@ -142,6 +187,7 @@ class JobSummary(BaseModel):
     evaluation: dict[str, EvaluationReport] | None = Field(
         None, description="per estimator, the evaluation against ground truth; null when the input has none")
     disagreement: DisagreementSummary | None = Field(None, description="estimator='both' only")
+    finetune: FinetuneSummary | None = Field(None, description="when the job fine-tuned the learned model")
     artifacts: list[str] = Field(default_factory=list, description="file names written into the job's output folder")
     warnings: list[str] = Field(default_factory=list, description="things the user should know (nothing fatal)")
 

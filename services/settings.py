@@ -34,6 +34,9 @@ class Settings(BaseSettings):
     auth_enabled: bool = Field(True, description="require Authorization: Bearer <token>")
     public_tenant: str = Field("public", description="tenant of every request while auth is disabled")
     job_time_limit_s: float = Field(6 * 3600.0, gt=0, description="a job running longer fails")
+    finetune_time_limit_s: float = Field(
+        1800.0, gt=0, description="fine-tuning in a job stops after this long (finetune.time_limit_s may lower it, "
+                                  "not raise it); the job then goes on with the steps done")
     visibility_timeout_s: float | None = Field(
         None, gt=0, description="broker redelivery delay of unacknowledged jobs; must exceed job_time_limit_s "
                                 "(default: 1.25 x limit + 60 s)")

@@ -142,3 +142,7 @@ def test_demo_renders_submits_and_reports(tmp_path):
     assert f"report: {report}" in result.stdout and report.stat().st_size > 1000
     summary = json.loads((tmp_path / "demo" / "results" / "report.json").read_text())["summary"]
     assert summary["frames"] == 8 and summary["evaluation"] is not None
+    # with the packaged model the demo runs both estimators: the report's plot shows learned, classical and GT
+    assert summary["estimators"] == ["classical", "learned"]
+    assert set(summary["evaluation"]) == {"classical", "learned"}
+    assert (tmp_path / "demo" / "results" / "top_view.png").stat().st_size > 1000

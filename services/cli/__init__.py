@@ -16,9 +16,11 @@ COMMAND_MODULES = [
     "services.cli.run_cmd",  # run
     "services.cli.eval_cmd",  # eval
     "services.cli.synth_cmd",  # synth; bench synth
+    "services.cli.accuracy_cmd",  # bench accuracy
     "services.cli.mcap_cmd",  # inspect; bench ingest
     "services.cli.classical_cmd",  # bench classical
     "services.cli.train_cmd",  # train; bench model
+    "services.cli.finetune_cmd",  # finetune; bench finetune
 ]
 
 

@@ -122,7 +122,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
     @app.command("run")
     def run(
         sequence: Path = typer.Argument(..., help="KITTI folder, folder layout, archive (.zip/.tar/.tar.gz) or .mcap log"),
-        estimator: str = typer.Option(None, "--estimator", "-e", help="classical | learned | both (default: classical)"),
+        estimator: str = typer.Option(None, "--estimator", "-e",
+                                      help="classical | learned | both (default: learned with --checkpoint, "
+                                           "else classical)"),
         checkpoint: str = typer.Option(None, "--checkpoint", help="learned model: a checkpoint file or 'default'"),
         out: Path = typer.Option(None, "--out", "-o", help="output folder (default: tgvo-runs/<sequence name>)"),
         device: str = typer.Option(None, "--device", help="auto | cpu | cuda (learned estimator; default: auto)"),
@@ -144,6 +146,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             if value is not None and value not in choices:
                 typer.echo(f"error: {flag} must be one of {', '.join(choices)}, got {value!r}", err=True)
                 raise typer.Exit(2)
+        if checkpoint is not None and estimator is None:  # naming a model asks for it
+            estimator = "learned"
         bars = StageBars(enabled=not quiet)
         try:
             job_params = load_params(params, {

@@ -23,7 +23,8 @@ Artifacts in ``out_dir`` (every file written atomically: a reader sees the old f
 ``top_view.png``, ``errors_vs_length.png``, ``errors_vs_speed.png``   plots (the error plots need ground truth);
 ``params.json``                                  the :class:`~api_schemas.jobs.JobParams` of the job;
 ``model_config.json``                            per estimator run, its configuration (learned: the checkpoint's);
-``depth.zip``                                    learned depth per frame (``outputs.depth``; see :class:`DepthArchive`).
+``depth.zip``                                    learned depth per frame (``outputs.depth``; see :class:`DepthArchive`);
+``finetuned.ckpt``                               the fine-tuned model the learned estimate used (``finetune.enabled``).
 
 A rerun into the same ``out_dir`` replaces these files and removes those of them the new run does not
 produce, so the folder always describes one run.
@@ -43,6 +44,7 @@ from typing import Any
 
 from api_schemas.jobs import (
     EstimatorRun,
+    FinetuneSummary,
     JobParams,
     JobReport,
     JobSummary,
@@ -62,10 +64,13 @@ STAGES = ("opening", "finetuning", "classical", "learned", "evaluating", "writin
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[2] / "model" / "assets" / "default.ckpt"
 """The packaged learned model that the checkpoint name ``default`` refers to."""
 
+FINETUNED_ARTIFACT = "finetuned.ckpt"
+"""The fine-tuned checkpoint's artifact name (a fine-tuning job's adapted model)."""
+
 ARTIFACT_NAMES = (
     "trajectory.kitti.txt", "trajectory.tum", "trajectory.classical.kitti.txt", "trajectory.classical.tum",
     "trajectory.mcap", "report.json", "report.html", "top_view.png", "errors_vs_length.png",
-    "errors_vs_speed.png", "params.json", "model_config.json", "depth.zip",
+    "errors_vs_speed.png", "params.json", "model_config.json", "depth.zip", FINETUNED_ARTIFACT,
 )
 """Every file name the pipeline may write into ``out_dir`` (a rerun removes those it did not write)."""
 
@@ -146,9 +151,10 @@ def open_job_sequence(input_path: Path, params: JobParams, work_dir: Path) -> St
     input_path = Path(input_path)
     calibration = _calibration_override(input_path, params, work_dir)
     if input_path.is_file() and is_mcap(input_path):  # the MCAP reader seeks to the window itself
+        # and, without the index pass, pairs while the first estimator's iteration decodes: one pass
         return open_sequence(input_path, calibration=calibration, stride=params.stride,
                              max_frames=params.max_frames, work_dir=work_dir,
-                             mcap_options=_mcap_options(params, with_window=True))
+                             mcap_options={**_mcap_options(params, with_window=True), "index_pass": False})
     windowed = params.start_s is not None or params.end_s is not None
     sequence = open_sequence(input_path, sequence_id=params.sequence_id, calibration=calibration,
                              stride=1 if windowed else params.stride,
@@ -259,7 +265,8 @@ def _run_finetune(sequence: StereoSequence, checkpoint: Path, params: JobParams,
 
     The hook is called as ``finetune(checkpoint_path, sequence, params.finetune, out_dir=..., device=...,
     progress=progress(done, total), should_cancel=...)`` and returns the new checkpoint's path, or a tuple
-    ``(path, info dict)``.
+    ``(path, info dict)``. Progress is stage ``finetuning`` in steps; it ends at the steps done (fewer than
+    asked when the fine-tuning time limit stopped it).
     """
     try:
         module = importlib.import_module("model.training.finetune")
@@ -274,8 +281,26 @@ def _run_finetune(sequence: StereoSequence, checkpoint: Path, params: JobParams,
     result = hook(checkpoint, sequence, params.finetune, out_dir=work_dir / "finetune", device=params.device,
                   progress=lambda done, total: progress("finetuning", done, total), should_cancel=should_cancel)
     path, info = result if isinstance(result, tuple) else (result, {})
-    progress("finetuning", params.finetune.steps, params.finetune.steps)
+    done = int(info.get("steps_done", params.finetune.steps))
+    progress("finetuning", done, done)
     return Path(path), {"checkpoint": Path(path).name, **_jsonable(info)}
+
+
+def _finetune_summary(info: Mapping[str, Any], params: JobParams) -> FinetuneSummary:
+    """The summary's ``finetune`` block; ``checkpoint`` is ``finetune.save_as``, the name the service registers
+    the adapted model under for the job's tenant (None outside the service unless the user gave one)."""
+    snippets = info.get("snippets")
+    return FinetuneSummary(
+        checkpoint=params.finetune.save_as,
+        steps=int(info.get("steps", params.finetune.steps)),
+        steps_done=int(info.get("steps_done", params.finetune.steps)),
+        stopped_by=str(info.get("stopped_by", "steps")),
+        frames_used=int(info.get("frames_used", 0)),
+        snippets=len(snippets) if isinstance(snippets, list) else int(snippets or 0),
+        seconds=float(info.get("seconds", 0.0)),
+        loss_first=info.get("loss_first"),
+        loss_last=info.get("loss_last"),
+    )
 
 
 # --------------------------------------------------------------------------------------------- evaluating
@@ -474,8 +499,10 @@ def run_pipeline(input_path: Path, out_dir: Path, params: JobParams, *, work_dir
         check_cancel(cancel)
 
         finetune_info = None
-        if params.finetune.enabled:
+        finetuned = None
+        if params.finetune.enabled:  # the estimators below then run the adapted weights
             checkpoint, finetune_info = _run_finetune(sequence, checkpoint, params, scratch, report, cancel)
+            finetuned = checkpoint
             check_cancel(cancel)
 
         results: dict[str, EstimateResult] = {}
@@ -513,7 +540,7 @@ def run_pipeline(input_path: Path, out_dir: Path, params: JobParams, *, work_dir
         report("evaluating", len(names), len(names))
         check_cancel(cancel)
 
-        written = _artifact_names(params, names, evaluation is not None, depth is not None)
+        written = _artifact_names(params, names, evaluation is not None, depth is not None, finetuned is not None)
         summary = JobSummary(
             sequence=sequence.name,
             frames=len(primary_traj),
@@ -527,6 +554,7 @@ def run_pipeline(input_path: Path, out_dir: Path, params: JobParams, *, work_dir
             processing_s=0.0,
             evaluation=evaluation,
             disagreement=None if disagreement is None else disagreement.summary(),
+            finetune=None if finetune_info is None else _finetune_summary(finetune_info, params),
             artifacts=written,
             warnings=warnings,
         )
@@ -548,18 +576,21 @@ def run_pipeline(input_path: Path, out_dir: Path, params: JobParams, *, work_dir
             finetune=finetune_info,
         )
         _write_artifacts(out_dir, scratch, job_report, estimates, primary, gt_span or ground_truth, configs,
-                         report, cancel, started)
+                         report, cancel, started, finetuned)
         _remove_stale(out_dir, written)
     return job_report.summary
 
 
-def _artifact_names(params: JobParams, names: list[str], evaluated: bool, depth: bool) -> list[str]:
+def _artifact_names(params: JobParams, names: list[str], evaluated: bool, depth: bool,
+                    finetuned: bool = False) -> list[str]:
     """The files this run writes, in writing order (report.json last)."""
     out = ["params.json", "model_config.json", "trajectory.kitti.txt", "trajectory.tum"]
     if len(names) > 1:
         out += ["trajectory.classical.kitti.txt", "trajectory.classical.tum"]
     if depth:
         out.append("depth.zip")
+    if finetuned:
+        out.append(FINETUNED_ARTIFACT)
     if params.outputs.mcap:
         out.append("trajectory.mcap")
     if params.outputs.plots:
@@ -574,8 +605,10 @@ def _artifact_names(params: JobParams, names: list[str], evaluated: bool, depth:
 
 def _write_artifacts(out_dir: Path, scratch: Path, job_report: JobReport, estimates: Mapping[str, Trajectory],
                      primary: str, ground_truth: Trajectory | None, configs: Mapping[str, Any],
-                     progress: PipelineProgress, should_cancel: Callable[[], bool], started: float) -> None:
-    """Write every artifact named in ``job_report.summary.artifacts`` into ``out_dir``, atomically each."""
+                     progress: PipelineProgress, should_cancel: Callable[[], bool], started: float,
+                     finetuned: Path | None = None) -> None:
+    """Write every artifact named in ``job_report.summary.artifacts`` into ``out_dir``, atomically each
+    (``finetuned`` is the fine-tuned checkpoint, moved in as ``finetuned.ckpt``)."""
     from model.trajectory import write_kitti, write_tum
     from services.report_html import render_report_html
 
@@ -611,6 +644,8 @@ def _write_artifacts(out_dir: Path, scratch: Path, job_report: JobReport, estima
             _write_mcap(path, estimates[primary], ground_truth)
         elif name == "depth.zip":
             atomic_move(scratch / "depth.zip", path)
+        elif name == FINETUNED_ARTIFACT:
+            atomic_move(finetuned, path)
         elif name in PLOT_TITLES:
             atomic_write_bytes(path, images[name])
         elif name == "report.html":

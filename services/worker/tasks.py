@@ -13,6 +13,13 @@ An attempt (one delivery of the task) goes:
    the artifact list and summary; older attempts' folders are removed. A crash anywhere before the record
    says "succeeded" leaves the previous state, and the next delivery starts over in a new folder.
 
+A fine-tuning job (``finetune.enabled``) runs with the service's bounds applied to its params
+(:func:`job_run_params`: fine-tuning stops at ``settings.finetune_time_limit_s`` or the job's lower
+``finetune.time_limit_s``; the job's own time limit still applies on top) and, once its pipeline has
+succeeded, its ``finetuned.ckpt`` is registered as ``DATA_DIR/checkpoints/<tenant>/<name>.ckpt``
+(:func:`register_finetuned`), the name being ``finetune.save_as`` or ``job-<job id>``. A cancelled or failed
+job registers nothing.
+
 Failures are recorded so the user can act: an :class:`~model.errors.InputError` keeps its message and
 code; a time limit is ``time_limit_exceeded``; anything else is ``internal_error`` with the exception's type
 and first line (the traceback goes to the worker log).
@@ -25,6 +32,7 @@ import mimetypes
 import os
 import re
 import secrets
+import shutil
 import socket
 import threading
 import time
@@ -34,7 +42,8 @@ from typing import Any
 import redis
 from celery.exceptions import SoftTimeLimitExceeded
 
-from api_schemas.jobs import Artifact, ErrorInfo, JobProgress, JobSummary
+from api_schemas.jobs import Artifact, ErrorInfo, JobParams, JobProgress, JobSummary
+from model.atomic import atomic_output
 from model.errors import CancelledError, InputError
 from services.settings import Settings
 from services.store import JobRecord, JobStore, StoreBusyError, remove_tree, swap_symlink, utc_now
@@ -80,11 +89,8 @@ def make_checkpoint_resolver(settings: Settings, tenant: str):  # noqa: ANN201 -
     def resolve(name: str) -> Path:
         if name == "default":
             candidates = [root / "default.ckpt", pipeline.DEFAULT_CHECKPOINT]
-        elif CHECKPOINT_NAME.match(name) and ".." not in name:
-            stem = name[:-5] if name.endswith(".ckpt") else name
-            candidates = [root / tenant / f"{stem}.ckpt"]
         else:
-            raise InputError(f"invalid checkpoint name {name!r}", code="unknown_checkpoint")
+            candidates = [tenant_checkpoint_path(settings, tenant, name)]
         for path in candidates:
             if path.is_file():
                 return path
@@ -92,6 +98,40 @@ def make_checkpoint_resolver(settings: Settings, tenant: str):  # noqa: ANN201 -
                          code="unknown_checkpoint")
 
     return resolve
+
+
+def tenant_checkpoint_path(settings: Settings, tenant: str, name: str) -> Path:
+    """Where the checkpoint ``name`` of ``tenant`` lives (what :func:`make_checkpoint_resolver` looks up)."""
+    stem = name[:-5] if name.endswith(".ckpt") else name
+    if not CHECKPOINT_NAME.match(stem) or ".." in stem:
+        raise InputError(f"invalid checkpoint name {name!r}", code="unknown_checkpoint")
+    return settings.resolved_data_dir / "checkpoints" / tenant / f"{stem}.ckpt"
+
+
+def job_run_params(settings: Settings, record: JobRecord) -> JobParams:
+    """The params the pipeline runs a job with: for fine-tuning, the effective time limit (the service's, or the
+    job's when lower) and the name the adapted checkpoint is registered under (``save_as`` or ``job-<id>``)."""
+    params = record.params
+    if not params.finetune.enabled:
+        return params
+    limit = settings.finetune_time_limit_s
+    if params.finetune.time_limit_s is not None:
+        limit = min(limit, params.finetune.time_limit_s)
+    finetune = params.finetune.model_copy(update={"time_limit_s": limit,
+                                                  "save_as": params.finetune.save_as or f"job-{record.id}"})
+    return params.model_copy(update={"finetune": finetune})
+
+
+def register_finetuned(settings: Settings, tenant: str, name: str, out_dir: Path) -> Path:
+    """Copy a succeeded attempt's ``finetuned.ckpt`` to the tenant's checkpoint ``name``, atomically (a job
+    naming it sees the old file or the new one); a checkpoint of that name is replaced."""
+    source = out_dir / pipeline.FINETUNED_ARTIFACT
+    if not source.is_file():
+        raise RuntimeError(f"fine-tuning succeeded but {source} is missing")
+    target = tenant_checkpoint_path(settings, tenant, name)
+    with atomic_output(target) as tmp:
+        shutil.copyfile(source, tmp)
+    return target
 
 
 class _Attempt:
@@ -218,14 +258,17 @@ def run_job(store: JobStore, job_id: str, worker: str | None = None) -> str:
         out_dir.mkdir(parents=True, exist_ok=True)
         work_dir.mkdir(parents=True, exist_ok=True)
         try:
+            params = job_run_params(settings, record)
             summary = pipeline.run_pipeline(
-                Path(record.input_path), out_dir, record.params, work_dir=work_dir, progress=attempt.progress,
+                Path(record.input_path), out_dir, params, work_dir=work_dir, progress=attempt.progress,
                 should_cancel=attempt.should_cancel,
                 resolve_checkpoint=make_checkpoint_resolver(settings, record.tenant))
             if not isinstance(summary, JobSummary):
                 summary = JobSummary.model_validate(summary)
             if attempt.lease_lost:
                 raise CancelledError("lease lost")
+            if params.finetune.enabled:
+                register_finetuned(settings, record.tenant, params.finetune.save_as, out_dir)
         except BaseException as exc:  # noqa: BLE001
             remove_tree(work_dir)
             if not isinstance(exc, Exception):

@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Recreates the packaged learned model, model/assets/default.ckpt, and the no-TAPE run it is compared with.
+#
+#   bash scripts/train_default.sh [OUT]        (OUT defaults to runs/default)
+#
+# 1. renders the training drives: kitti-like seeds 1000-1009 (seeds >= 1000 are reserved for training; the
+#    accuracy bench holds out 1-5, the classical VO was tuned on 100-102), 240 frames each at 192x640;
+# 2. trains the cpu preset with TAPE (seed 0), and the same preset without TAPE (the ablation row);
+# 3. exports the TAPE run's last checkpoint, without optimiser state, to model/assets/default.ckpt.
+#
+# On 2 CPU cores each training run takes about 35-50 minutes (see model/assets/README.md).
+set -euo pipefail
+OUT=${1:-runs/default}
+SEEDS=$(seq 1000 1009)
+DATA=()
+for s in $SEEDS; do
+  if [ ! -f "$OUT/data/kitti-like-$s/poses/00.txt" ]; then
+    tgvo synth --preset kitti-like --frames 240 --seed "$s" --size 192x640 --format kitti --sequence 00 \
+      --out "$OUT/data/kitti-like-$s" --workers 2
+  fi
+  DATA+=(--data "$OUT/data/kitti-like-$s/sequences/00")
+done
+tgvo train --config cpu "${DATA[@]}" --out "$OUT/cpu-tape" --seed 0
+tgvo train --config cpu "${DATA[@]}" --out "$OUT/cpu-notape" --no-tape --seed 0
+tgvo export "$OUT/cpu-tape/last.ckpt" --out model/assets/default.ckpt \
+  --info "data=synthetic kitti-like seeds 1000-1009, 240 frames each, rendered at 192x640" \
+  --info "command=bash scripts/train_default.sh"

@@ -1,0 +1,61 @@
+"""The packaged learned model (model/assets/default.ckpt): what it is, that it runs out of the box, and that
+the stationary hold keeps it still at stops without hurting the moving frames."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from model.checkpoint import load_checkpoint_config, read_checkpoint
+from model.inference import LearnedEstimator
+from model.stop_metrics import ground_truth_stops, moving_step_error, stop_drift_m
+from model.synthetic import make_sequence
+from services.cli import build_app
+from services.worker.pipeline import DEFAULT_CHECKPOINT
+
+ASSETS = DEFAULT_CHECKPOINT.parent
+
+
+def test_the_default_checkpoint_is_the_cpu_preset_with_its_config_and_recipe():
+    assert DEFAULT_CHECKPOINT.is_file(), "model/assets/default.ckpt is part of the package"
+    assert DEFAULT_CHECKPOINT.stat().st_size < 20 * 2**20
+    payload = read_checkpoint(DEFAULT_CHECKPOINT)
+    assert payload["optimizer"] is None and payload["rng"] is None  # an inference copy
+    config = load_checkpoint_config(DEFAULT_CHECKPOINT)
+    assert config.preset == "cpu" and config.model.tape and payload["step"] == config.steps
+    saved = json.loads((ASSETS / "default.json").read_text())
+    assert saved["config"] == json.loads(config.to_json())
+    assert "scripts/train_default.sh" in saved["command"]
+    assert "seeds 1000-1009" in payload["info"]["data"]
+
+
+@pytest.fixture(scope="module")
+def drive_with_a_stop():
+    """A kitti-like drive (held-out seed) that stops for 3 s after 2 s of driving."""
+    return make_sequence("kitti-like", 70, seed=21, size=(188, 620), stops="2:3")
+
+
+def test_run_with_the_default_checkpoint_uses_the_learned_model(drive_with_a_stop, tmp_path):
+    from model.data.folder import write_folder_sequence
+
+    folder = write_folder_sequence(make_sequence("kitti-like", 12, seed=22, size=(188, 620)), tmp_path / "seq")
+    result = CliRunner().invoke(build_app(), ["run", str(folder), "--checkpoint", "default", "--out",
+                                              str(tmp_path / "out"), "--quiet"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "out" / "report.json").read_text())["summary"]
+    assert summary["estimators"] == ["learned"]
+    assert len(np.loadtxt(tmp_path / "out" / "trajectory.kitti.txt")) == 12
+
+
+def test_stationary_hold_stops_the_drift_and_costs_nothing_on_moving_frames(drive_with_a_stop):
+    gt = drive_with_a_stop.ground_truth
+    assert ground_truth_stops(gt.T_world_cam), "the drive has a stop"
+    held = LearnedEstimator(DEFAULT_CHECKPOINT, device="cpu").estimate(drive_with_a_stop).trajectory
+    free = LearnedEstimator(DEFAULT_CHECKPOINT, device="cpu", hold_stationary=False).estimate(
+        drive_with_a_stop).trajectory
+    assert max(stop_drift_m(gt, held)) < 0.05
+    moving_held, moving_free = moving_step_error(gt, held), moving_step_error(gt, free)
+    assert moving_held["mean_m"] <= moving_free["mean_m"] * 1.01 + 1e-6, (moving_held, moving_free)
