@@ -71,12 +71,12 @@ class FrameStore:
                 meta = json.loads(meta_path.read_text())
                 frames = np.memmap(data_path, np.uint8, "r", shape=tuple(meta["shape"]))
                 return cls(sequence.name, frames, calibration, np.asarray(meta["frame_indices"]),
-                           _relative_ground_truth(sequence, np.asarray(meta["frame_indices"])))
+                           relative_ground_truth(sequence, np.asarray(meta["frame_indices"])))
         frames, indices = _read_frames(sequence, height, width, data_path, on_frame)
         if meta_path is not None:
             atomic_write_text(meta_path, json.dumps({"shape": list(frames.shape), "frame_indices": indices.tolist(),
                                                      "name": sequence.name}))
-        return cls(sequence.name, frames, calibration, indices, _relative_ground_truth(sequence, indices))
+        return cls(sequence.name, frames, calibration, indices, relative_ground_truth(sequence, indices))
 
 
 def _cache_key(sequence: StereoSequence, height: int, width: int) -> str:
@@ -116,7 +116,9 @@ def _read_frames(sequence: StereoSequence, height: int, width: int, data_path: P
     return np.stack(pairs), np.asarray(indices)
 
 
-def _relative_ground_truth(sequence: StereoSequence, indices: np.ndarray) -> np.ndarray | None:
+def relative_ground_truth(sequence: StereoSequence, indices: np.ndarray) -> np.ndarray | None:
+    """``(n-1,4,4)`` ground-truth ``T_t_t1`` between the given consecutive frames, or None when the sequence
+    has no ground truth or it misses one of them."""
     if sequence.ground_truth is None:
         return None
     try:

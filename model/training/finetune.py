@@ -50,10 +50,10 @@ from model.estimator import CancelFn, check_cancel
 from model.networks.framework import VOFramework
 from model.sequence import StereoSequence
 from model.training.config import TrainConfig
-from model.training.data import FrameStore, WindowSampler, _relative_ground_truth, resize_rgb
-from model.training.objective import framework_losses, pose_errors
+from model.training.data import FrameStore, WindowSampler, relative_ground_truth, resize_rgb
+from model.training.objective import pose_errors
 from model.training.schedule import StagedSchedule
-from model.training.trainer import resolve_device, seed_everything
+from model.training.trainer import optimisation_step, resolve_device, seed_everything
 
 FINETUNED_NAME = "finetuned.ckpt"
 """File name of the adapted checkpoint in ``out_dir``."""
@@ -204,7 +204,7 @@ def read_snippets(sequence: StereoSequence, snippets: Sequence[range], height: i
         read = range(snippet.start, snippet.start + len(frames))
         idx_arr = np.asarray(idx, dtype=np.int64)
         stores.append((read, FrameStore(f"{sequence.name}[{read.start}:{read.stop}]", np.stack(frames), calibration,
-                                        idx_arr, _relative_ground_truth(sequence, idx_arr))))
+                                        idx_arr, relative_ground_truth(sequence, idx_arr))))
     return stores
 
 
@@ -302,13 +302,7 @@ def finetune(checkpoint: str | Path, sequences: StereoSequence | Sequence[Stereo
         for group in optimizer.param_groups:
             group["lr"] = schedule.learning_rate(step)
         batch = sampler.sample(config.data.batch_size).to(torch_device)
-        with torch.autocast(device_type=torch_device.type, dtype=torch.bfloat16, enabled=use_amp):
-            out = framework_losses(net, batch, config.loss, "full", pc_factor=1.0)
-        optimizer.zero_grad(set_to_none=True)
-        out.total.backward()
-        if config.optim.grad_clip:
-            torch.nn.utils.clip_grad_norm_(params, config.optim.grad_clip)
-        optimizer.step()
+        out = optimisation_step(net, batch, config, "full", 1.0, optimizer, params, use_amp)
         losses.append(out.terms["total"])
         if out.poses is not None and batch.T_gt is not None:
             t_errors.append(pose_errors(out.poses.cpu(), batch.T_gt.cpu())["translation_error_m"])

@@ -55,6 +55,21 @@ def seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
 
 
+def optimisation_step(net: VOFramework, batch, config: TrainConfig, stage: str, pc_factor: float,
+                      optimizer: torch.optim.Optimizer, params: list[torch.nn.Parameter], use_amp: bool):
+    """One optimiser step on ``batch``: the losses of ``stage`` (bf16 autocast when ``use_amp``), backward,
+    gradient clipping at ``config.optim.grad_clip``, update. Returns the :class:`ObjectiveOutput`."""
+    device_type = batch.left.device.type
+    with torch.autocast(device_type=device_type, dtype=torch.bfloat16, enabled=use_amp):
+        out = framework_losses(net, batch, config.loss, stage, pc_factor)
+    optimizer.zero_grad(set_to_none=True)
+    out.total.backward()
+    if config.optim.grad_clip:
+        torch.nn.utils.clip_grad_norm_(params, config.optim.grad_clip)
+    optimizer.step()
+    return out
+
+
 @dataclass
 class TrainResult:
     """Where a run left its outputs and how it ended."""
@@ -132,13 +147,7 @@ class Trainer:
             for group in optimizer.param_groups:
                 group["lr"] = lr
             batch = sampler.sample(cfg.data.batch_size).to(self.device)
-            with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=use_amp):
-                out = framework_losses(net, batch, cfg.loss, stage, pc_factor)
-            optimizer.zero_grad(set_to_none=True)
-            out.total.backward()
-            if cfg.optim.grad_clip:
-                torch.nn.utils.clip_grad_norm_(params, cfg.optim.grad_clip)
-            optimizer.step()
+            out = optimisation_step(net, batch, cfg, stage, pc_factor, optimizer, params, use_amp)
             terms = dict(out.terms)
             if out.poses is not None and batch.T_gt is not None:
                 terms.update(pose_errors(out.poses.cpu(), batch.T_gt.cpu()))
