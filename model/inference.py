@@ -7,7 +7,8 @@ the network input size; DepthNet, the Final Flow Generator and TAPE are not buil
 (``with_depth``). Pairs are batched; each predicted ``T_t_t1`` (frame t+1 -> frame t) is integrated by
 :meth:`Trajectory.from_relative`. When :mod:`model.stationary` judges the vehicle stationary, the step is
 held at the identity (``hold_stationary``, on by default), which the paper names as its failure case on
-KITTI 07.
+KITTI 07; when it judges that the camera only rotated (a stopping car pitching on its suspension), the
+step keeps the network's rotation and its translation is zeroed.
 
 Loaded networks are cached per process, keyed by (checkpoint path, its mtime, device, parts), so a worker
 reuses a model across jobs and picks up a replaced checkpoint file.
@@ -32,6 +33,7 @@ from model.geometry import pose_vector_to_matrix, rotation_angle
 from model.networks.depth_net import disparity_to_depth
 from model.networks.framework import VOFramework
 from model.sequence import StereoSequence
+from model.stationary import CameraMotion, StationaryDetector, hold_step
 from model.training.config import TrainConfig
 from model.training.data import resize_rgb
 from model.training.trainer import resolve_device
@@ -80,7 +82,7 @@ class LearnedEstimator:
         with_depth: also run DepthNet on every left image; per-frame diagnostics then carry the median depth
             and ``depth_sink`` (if given) receives each depth map.
         hold_stationary: hold the pose when :class:`model.stationary.StationaryDetector` says the camera
-            stands still.
+            stands still, and the position when it says the camera only rotated.
         depth_sink: see :data:`DepthSink`.
     """
 
@@ -111,15 +113,13 @@ class LearnedEstimator:
         K = torch.tensor(calib.K, dtype=torch.float32, device=self.device)
         detector = None
         if self.hold_stationary:
-            from model.stationary import StationaryDetector
-
-            detector = StationaryDetector()
+            detector = StationaryDetector(K=sequence.calibration.K)
         total = sequence.length
         indices: list[int] = []
         stamps: list[float] = []
         frames: list[dict[str, Any]] = []
         steps: list[np.ndarray] = []
-        pending: list[tuple[torch.Tensor, torch.Tensor, bool]] = []  # (img_t, img_t1, stationary) of queued pairs
+        pending: list[tuple[torch.Tensor, torch.Tensor, CameraMotion]] = []  # (img_t, img_t1, motion) of queued pairs
         depth_queue: list[tuple[int, torch.Tensor]] = []
         prev: torch.Tensor | None = None
         started = time.perf_counter()
@@ -132,11 +132,11 @@ class LearnedEstimator:
                 poses = self._predict(net, pending, K)
                 dt = time.perf_counter() - t0
                 network_s += dt
-                for (_, _, stationary), vector in zip(pending, poses):
-                    T = np.eye(4) if stationary else pose_vector_to_matrix(vector)
+                for (_, _, motion), vector in zip(pending, poses):
+                    T = hold_step(pose_vector_to_matrix(vector), motion)
                     steps.append(T)
                     frame = frames[len(steps)]
-                    frame.update(stationary=bool(stationary), time_ms=1000.0 * dt / len(pending),
+                    frame.update(stationary=motion is CameraMotion.STATIONARY, motion=motion.value, time_ms=1000.0 * dt / len(pending),
                                  translation_m=float(np.linalg.norm(T[:3, 3])),
                                  rotation_deg=float(np.degrees(rotation_angle(T[:3, :3]))),
                                  raw_pose=[float(v) for v in vector])
@@ -151,12 +151,12 @@ class LearnedEstimator:
         for frame in sequence:
             left = resize_rgb(frame.left, w, h)
             img = torch.from_numpy(np.ascontiguousarray(left)).permute(2, 0, 1).float().div_(255.0)
-            stationary = detector.update(frame.left) if detector is not None else False
+            motion = detector.update_motion(frame.left) if detector is not None else CameraMotion.MOVING
             indices.append(int(frame.index))
             stamps.append(float(frame.timestamp_s))
             frames.append({"index": int(frame.index), "stationary": False, "time_ms": 0.0})
             if prev is not None:
-                pending.append((prev, img, stationary))
+                pending.append((prev, img, motion))
             if self.with_depth:
                 depth_queue.append((len(indices) - 1, img))
             prev = img
@@ -174,6 +174,7 @@ class LearnedEstimator:
             "input_size": [h, w], "batch_size": self.batch_size, "pairs": len(steps),
             "hold_stationary": self.hold_stationary,
             "stationary_frames": int(sum(f["stationary"] for f in frames)),
+            "rotation_only_frames": int(sum(f.get("motion") == CameraMotion.ROTATING.value for f in frames)),
             "network_pairs_per_s": len(steps) / network_s if network_s > 0 else None,
             "elapsed_s": elapsed,
         }

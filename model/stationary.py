@@ -19,17 +19,36 @@ Thresholds (all in pixels of the working resolution, 640 px wide by default, i.e
 * ``max_median_displacement_px = 0.15``: stationary when the median displacement is below it. Tracking noise
   on a still, textured scene with sensor noise of a few grey levels is ~0.01-0.05 px; a car moving at
   walking pace (0.1 m per frame) moves street-scene corners by about a pixel (median).
+* ``max_median_parallax_px = 0.12``: with intrinsics, a moving image whose median parallax after removing the
+  best pure rotation is below this counts as rotation without translation. Measured on a rendered
+  kitti-like stop (seed 1, 620 px wide, two renderings): the settling, pitching camera gives 0.04-0.10 px;
+  steps of 0.45-1.1 cm give 0.10-0.16 px, 2 cm 0.14-0.20 px, 5 cm 0.19-0.29 px. Steps of about a centimetre
+  may therefore be held, which costs at most that centimetre; a camera creeping forward more slowly builds
+  parallax against the position reference until it crosses the threshold.
 * ``min_points = 25``: with fewer tracked corners there is no evidence either way and the detector reports
   "not stationary" (the caller then treats the frame as it would any other: e.g. as a degenerate frame).
 
-Use :class:`StationaryDetector` for a stream (``update(left) -> bool``), :func:`motion_evidence` with
+**Rotation without translation.** A stopping car's body still pitches on its suspension for a few frames
+after the wheels stand still. The image then moves (a near-uniform vertical shift) although the camera
+centre does not, and a pose network asked about such a pair answers with a centimetre-scale translation.
+Given the camera intrinsics, the detector separates the two: it fits the pure rotation ``R`` that best maps
+the reference corners' viewing rays onto the current ones (least squares on unit rays, Kabsch) and measures
+the **median parallax**, the residual image distance once that rotation is removed. A rotation moves every
+corner by the same homography ``K R K^-1`` whatever its depth; a translation moves near corners more than far
+ones, which no rotation explains. Median parallax below ``max_median_parallax_px`` means the camera centre
+has not moved: :class:`CameraMotion` ``ROTATING``, where an estimator keeps its rotation and zeroes the
+translation.
+
+Use :class:`StationaryDetector` for a stream (``update(left) -> bool``, or ``update_motion(left) ->
+CameraMotion`` with intrinsics), :func:`motion_evidence` with
 :func:`is_stationary` on a pair of images, or :func:`evidence_from_displacements` with :func:`is_stationary`
 when the caller already tracks features (the classical VO does).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from enum import Enum
 
 import cv2
 import numpy as np
@@ -42,6 +61,8 @@ class StationaryConfig:
     Attributes:
         working_width: images are resized to this width (aspect kept) before any analysis, pixels.
         max_median_displacement_px: stationary when the median corner displacement is below this, pixels.
+        max_median_parallax_px: rotation without translation when the median residual after removing the best
+            pure rotation is below this, pixels (used only when the detector knows the intrinsics).
         min_points: fewest tracked corners that count as evidence.
         max_corners: corners detected in the reference image.
         corner_quality: ``qualityLevel`` of ``cv2.goodFeaturesToTrack`` (relative to the best corner).
@@ -51,6 +72,7 @@ class StationaryConfig:
 
     working_width: int = 640
     max_median_displacement_px: float = 0.15
+    max_median_parallax_px: float = 0.12
     min_points: int = 25
     max_corners: int = 300
     corner_quality: float = 0.01
@@ -67,11 +89,25 @@ class MotionEvidence:
             (``inf`` when nothing could be tracked).
         n_points: corners tracked consistently (forward and backward).
         identical: the two images are byte-identical (a duplicated frame).
+        median_parallax_px: median residual after removing the best pure rotation, working-resolution pixels
+            (``inf`` when not measured: no intrinsics, or too few corners).
     """
 
     median_displacement_px: float
     n_points: int
     identical: bool
+    median_parallax_px: float = float("inf")
+
+
+class CameraMotion(Enum):
+    """What the image evidence says the camera did between the reference and the current frame."""
+
+    MOVING = "moving"
+    """The camera centre moved (or there is no evidence either way)."""
+    ROTATING = "rotating"
+    """The image moved, but as a pure rotation would move it: the camera centre stayed put."""
+    STATIONARY = "stationary"
+    """The image did not move."""
 
 
 _KLT_WINDOW = (21, 21)
@@ -114,18 +150,55 @@ def detect_corners(prepared: np.ndarray, config: StationaryConfig) -> np.ndarray
     return corners.astype(np.float32)
 
 
-def _track_displacements(ref: np.ndarray, ref_corners: np.ndarray, cur: np.ndarray,
-                         config: StationaryConfig) -> np.ndarray:
-    """Displacements ``(M,)`` pixels of the corners tracked consistently from ``ref`` to ``cur``."""
+def _track(ref: np.ndarray, ref_corners: np.ndarray, cur: np.ndarray,
+           config: StationaryConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Corners tracked consistently (forward and backward) from ``ref`` to ``cur``: their positions in the
+    reference and in the current image, ``(M,2)`` pixels each."""
     if len(ref_corners) == 0:
-        return np.empty(0)
+        return np.empty((0, 2), np.float32), np.empty((0, 2), np.float32)
     fwd, st1, _ = cv2.calcOpticalFlowPyrLK(ref, cur, ref_corners, None, winSize=_KLT_WINDOW,
                                            maxLevel=_KLT_LEVELS, criteria=_KLT_CRITERIA)
     bwd, st2, _ = cv2.calcOpticalFlowPyrLK(cur, ref, fwd, None, winSize=_KLT_WINDOW,
                                            maxLevel=_KLT_LEVELS, criteria=_KLT_CRITERIA)
     fb_error = np.linalg.norm((bwd - ref_corners).reshape(-1, 2), axis=1)
     ok = (st1.ravel() == 1) & (st2.ravel() == 1) & (fb_error < config.max_forward_backward_px)
-    return np.linalg.norm((fwd - ref_corners).reshape(-1, 2)[ok], axis=1)
+    return ref_corners.reshape(-1, 2)[ok], fwd.reshape(-1, 2)[ok]
+
+
+def _unit_rays(points_px: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Unit viewing rays ``(M,3)`` of pixels ``(M,2)`` through intrinsics ``K (3,3)``."""
+    homogeneous = np.column_stack([points_px, np.ones(len(points_px))])
+    rays = homogeneous @ np.linalg.inv(K).T
+    return rays / np.linalg.norm(rays, axis=1, keepdims=True)
+
+
+def _best_rotation(rays_from: np.ndarray, rays_to: np.ndarray) -> np.ndarray:
+    """The rotation ``R (3,3)`` minimising ``sum ||rays_to - R rays_from||^2`` (Kabsch), rays ``(M,3)``."""
+    u, _, vt = np.linalg.svd(rays_to.T @ rays_from)
+    d = np.sign(np.linalg.det(u @ vt))
+    return u @ np.diag([1.0, 1.0, d]) @ vt
+
+
+def median_parallax_px(ref_px: np.ndarray, cur_px: np.ndarray, K: np.ndarray) -> float:
+    """Median image distance (pixels) between ``cur_px`` and ``ref_px`` moved by the best pure rotation.
+
+    ``ref_px``, ``cur_px``: ``(M,2)`` matched pixels (``M >= 3``); ``K (3,3)``: intrinsics of those pixels.
+    The rotation is fitted twice, the second time on the corners within three times the first fit's median
+    residual (a moving object should not bend it).
+    """
+    rays_ref, rays_cur = _unit_rays(ref_px, K), _unit_rays(cur_px, K)
+
+    def residuals(R: np.ndarray) -> np.ndarray:
+        projected = (rays_ref @ R.T) @ K.T
+        in_front = projected[:, 2] > 1e-9
+        px = projected[:, :2] / np.where(in_front, projected[:, 2], 1.0)[:, None]
+        return np.where(in_front, np.linalg.norm(px - cur_px, axis=1), np.inf)
+
+    first = residuals(_best_rotation(rays_ref, rays_cur))
+    inliers = first <= 3.0 * np.median(first) + 1e-6
+    if inliers.sum() >= 3:
+        first = residuals(_best_rotation(rays_ref[inliers], rays_cur[inliers]))
+    return float(np.median(first))
 
 
 def motion_evidence(reference: np.ndarray, current: np.ndarray,
@@ -136,9 +209,19 @@ def motion_evidence(reference: np.ndarray, current: np.ndarray,
         return MotionEvidence(0.0, config.min_points, True)
     ref = prepare_image(reference, config)
     cur = prepare_image(current, config)
-    disp = _track_displacements(ref, detect_corners(ref, config), cur, config)
+    ref_px, cur_px = _track(ref, detect_corners(ref, config), cur, config)
+    return _evidence(ref_px, cur_px, None, config)
+
+
+def _evidence(ref_px: np.ndarray, cur_px: np.ndarray, K_working: np.ndarray | None,
+              config: StationaryConfig) -> MotionEvidence:
+    """Evidence from matched corners ``(M,2)`` at the working resolution; parallax only with ``K_working``."""
+    disp = np.linalg.norm(cur_px - ref_px, axis=1)
     median = float(np.median(disp)) if len(disp) else float("inf")
-    return MotionEvidence(median, int(len(disp)), False)
+    parallax = float("inf")
+    if K_working is not None and len(disp) >= config.min_points:
+        parallax = median_parallax_px(ref_px.astype(np.float64), cur_px.astype(np.float64), K_working)
+    return MotionEvidence(median, int(len(disp)), False, parallax)
 
 
 def evidence_from_displacements(displacements_px: np.ndarray, image_width: int,
@@ -164,52 +247,115 @@ def is_stationary(evidence: MotionEvidence, config: StationaryConfig | None = No
     return enough and evidence.median_displacement_px < config.max_median_displacement_px
 
 
-class StationaryDetector:
-    """Streaming stationary test: call :meth:`update` with each left image in order.
+def classify_motion(evidence: MotionEvidence, config: StationaryConfig | None = None) -> CameraMotion:
+    """:data:`CameraMotion.STATIONARY` as :func:`is_stationary`; else ``ROTATING`` when enough corners have a
+    median parallax below ``config.max_median_parallax_px``; else ``MOVING``."""
+    config = config or StationaryConfig()
+    if is_stationary(evidence, config):
+        return CameraMotion.STATIONARY
+    if evidence.n_points >= config.min_points and evidence.median_parallax_px < config.max_median_parallax_px:
+        return CameraMotion.ROTATING
+    return CameraMotion.MOVING
 
-    The detector keeps a reference image (the last frame judged moving, or the first frame) and compares
-    every new frame against it. The reference is replaced by the current frame when the current frame is
-    judged moving and has enough corners of its own; it is kept while the vehicle stands still and across
-    frames without texture (black or uniform images), which therefore never count as stationary.
+
+def hold_step(T_t_t1: np.ndarray, motion: CameraMotion) -> np.ndarray:
+    """An estimated frame-to-frame motion ``(4,4)`` held according to the image evidence: the identity when
+    ``STATIONARY``, the rotation alone (zero translation) when ``ROTATING``, unchanged when ``MOVING``."""
+    if motion is CameraMotion.STATIONARY:
+        return np.eye(4)
+    held = np.array(T_t_t1, dtype=np.float64)
+    if motion is CameraMotion.ROTATING:
+        held[:3, 3] = 0.0
+    return held
+
+
+def scale_intrinsics(K: np.ndarray, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> np.ndarray:
+    """Intrinsics ``K (3,3)`` of an ``from_hw`` image for the same image resized to ``to_hw`` (``(h, w)``
+    pixels), in the pixel-corner convention of ``cv2.resize``."""
+    sy, sx = to_hw[0] / from_hw[0], to_hw[1] / from_hw[1]
+    scaled = np.array(K, dtype=np.float64)
+    scaled[0, 0], scaled[0, 1], scaled[0, 2] = K[0, 0] * sx, K[0, 1] * sx, (K[0, 2] + 0.5) * sx - 0.5
+    scaled[1, 1], scaled[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5
+    return scaled
+
+
+class StationaryDetector:
+    """Streaming motion test: call :meth:`update_motion` (or :meth:`update`) with each left image in order.
+
+    The detector keeps two reference images:
+
+    * the *still* reference, the last frame that was not judged stationary: every new frame's displacement
+      is measured against it, so a stop reads as stationary from its second frame on, and a slow creep adds
+      up against it until it is seen;
+    * the *position* reference, the last frame judged moving: the parallax is measured against it, so a
+      camera that keeps its position while pitching over several frames stays ``ROTATING``, and a translation
+      too slow to show parallax in one frame adds up until it does.
+
+    Both move to the current frame when it is judged moving (and has enough corners of its own); the still
+    reference alone moves when it is judged rotating. Frames without texture (black or uniform images)
+    change neither, and never count as stationary.
+
+    Args:
+        config: the thresholds.
+        K: ``(3,3)`` intrinsics of the images that will be fed (their own resolution). Without them the
+            detector never reports :data:`CameraMotion.ROTATING`.
 
     Attributes:
-        config: the thresholds.
-        last_evidence: the :class:`MotionEvidence` of the latest :meth:`update` (``None`` before the second frame).
+        last_evidence: the :class:`MotionEvidence` of the latest update (``None`` before the second frame);
+            its parallax is measured against the position reference.
     """
 
-    def __init__(self, config: StationaryConfig | None = None) -> None:
+    def __init__(self, config: StationaryConfig | None = None, K: np.ndarray | None = None) -> None:
         self.config = config or StationaryConfig()
+        self.K = None if K is None else np.asarray(K, dtype=np.float64).reshape(3, 3)
         self.last_evidence: MotionEvidence | None = None
-        self._ref_raw: np.ndarray | None = None
-        self._ref: np.ndarray | None = None
-        self._ref_corners: np.ndarray | None = None
+        self._still: _Reference | None = None
+        self._position: _Reference | None = None
 
     def reset(self) -> None:
-        """Forget the reference (e.g. at a sequence boundary)."""
+        """Forget the references (e.g. at a sequence boundary)."""
         self.last_evidence = None
-        self._ref_raw = self._ref = self._ref_corners = None
-
-    def _set_reference(self, raw: np.ndarray, prepared: np.ndarray, corners: np.ndarray) -> None:
-        self._ref_raw, self._ref, self._ref_corners = raw, prepared, corners
+        self._still = self._position = None
 
     def update(self, left: np.ndarray) -> bool:
-        """Feed the next left image (``(H,W)`` uint8 gray or ``(H,W,3)`` uint8 RGB); True if the camera is
-        judged stationary relative to the reference (never for the first frame)."""
+        """Feed the next left image; True if the camera is judged stationary (see :meth:`update_motion`)."""
+        return self.update_motion(left) is CameraMotion.STATIONARY
+
+    def update_motion(self, left: np.ndarray) -> CameraMotion:
+        """Feed the next left image (``(H,W)`` uint8 gray or ``(H,W,3)`` uint8 RGB) and classify the camera's
+        motion (always ``MOVING`` for the first frame)."""
         cfg = self.config
-        if self._ref_raw is not None and self._ref_raw.shape == left.shape and np.array_equal(self._ref_raw, left):
+        still = self._still
+        if still is not None and still.raw.shape == left.shape and np.array_equal(still.raw, left):
             self.last_evidence = MotionEvidence(0.0, cfg.min_points, True)
-            return True
+            return CameraMotion.STATIONARY
         cur = prepare_image(left, cfg)
-        if self._ref is None or len(self._ref_corners) < cfg.min_points or self._ref.shape != cur.shape:
-            self._set_reference(left.copy(), cur, detect_corners(cur, cfg))
+        if still is None or len(still.corners) < cfg.min_points or still.prepared.shape != cur.shape:
+            self._still = self._position = _Reference(left.copy(), cur, detect_corners(cur, cfg))
             self.last_evidence = None
-            return False
-        disp = _track_displacements(self._ref, self._ref_corners, cur, cfg)
-        median = float(np.median(disp)) if len(disp) else float("inf")
-        self.last_evidence = MotionEvidence(median, int(len(disp)), False)
-        if is_stationary(self.last_evidence, cfg):
-            return True
-        corners = detect_corners(cur, cfg)
-        if len(corners) >= cfg.min_points:
-            self._set_reference(left.copy(), cur, corners)
-        return False
+            return CameraMotion.MOVING
+        ref_px, cur_px = _track(still.prepared, still.corners, cur, cfg)
+        evidence = _evidence(ref_px, cur_px, None, cfg)
+        if self.K is not None and not is_stationary(evidence, cfg):
+            K_working = scale_intrinsics(self.K, left.shape[:2], cur.shape)
+            if self._position is not still:
+                ref_px, cur_px = _track(self._position.prepared, self._position.corners, cur, cfg)
+            evidence = replace(evidence, median_parallax_px=_evidence(ref_px, cur_px, K_working, cfg).median_parallax_px)
+        self.last_evidence = evidence
+        motion = classify_motion(evidence, cfg)
+        if motion is not CameraMotion.STATIONARY:
+            corners = detect_corners(cur, cfg)
+            if len(corners) >= cfg.min_points:
+                self._still = _Reference(left.copy(), cur, corners)
+                if motion is CameraMotion.MOVING:
+                    self._position = self._still
+        return motion
+
+
+@dataclass(frozen=True)
+class _Reference:
+    """A reference frame: the image as fed, prepared (gray, working size, normalised), and its corners."""
+
+    raw: np.ndarray
+    prepared: np.ndarray
+    corners: np.ndarray

@@ -28,6 +28,7 @@ from model.inference import load_cached
 from model.networks.framework import flow_scale_px
 from model.networks.tape import make_df_groups
 from model.sequence import StereoSequence
+from model.stationary import CameraMotion, StationaryDetector, hold_step
 from model.training.data import resize_rgb
 from model.training.trainer import resolve_device
 from model.trajectory import Trajectory
@@ -40,7 +41,7 @@ class TapeEstimator:
         checkpoint_path: a ``.ckpt`` with DepthNet, the pair network and TAPE.
         device: ``auto`` (CUDA when available), ``cpu``, ``cuda``...
         hold_stationary: hold the pose where :class:`model.stationary.StationaryDetector` says the camera
-            stands still.
+            stands still, and the position where it says the camera only rotated.
     """
 
     name = "tape"
@@ -63,12 +64,10 @@ class TapeEstimator:
         K = torch.tensor(sequence.calibration.scaled_to(w, h).K, dtype=torch.float32, device=self.device)
         detector = None
         if self.hold_stationary:
-            from model.stationary import StationaryDetector
-
-            detector = StationaryDetector()
+            detector = StationaryDetector(K=sequence.calibration.K)
         images: list[torch.Tensor] = []  # frames since the last predicted window's last frame (inclusive)
         recent: deque[torch.Tensor] = deque(maxlen=window)  # the last `window` frames
-        stationary: list[bool] = []
+        motions: list[CameraMotion] = []
         indices: list[int] = []
         stamps: list[float] = []
         vectors: list[np.ndarray] = []  # one T_t_t1 vector per pair, in order
@@ -77,7 +76,7 @@ class TapeEstimator:
             left = resize_rgb(frame.left, w, h)
             images.append(torch.from_numpy(np.ascontiguousarray(left)).permute(2, 0, 1).float().div_(255.0))
             recent.append(images[-1])
-            stationary.append(detector.update(frame.left) if detector is not None else False)
+            motions.append(detector.update_motion(frame.left) if detector is not None else CameraMotion.MOVING)
             indices.append(int(frame.index))
             stamps.append(float(frame.timestamp_s))
             if len(images) == window:  # a full window of new pairs is waiting
@@ -94,10 +93,11 @@ class TapeEstimator:
         frames: list[dict[str, Any]] = [{"index": indices[0], "stationary": False}]
         steps = []
         for k, vector in enumerate(vectors):
-            held = stationary[k + 1]
-            T = np.eye(4) if held else pose_vector_to_matrix(vector)
+            motion = motions[k + 1]
+            T = hold_step(pose_vector_to_matrix(vector), motion)
             steps.append(T)
-            frames.append({"index": indices[k + 1], "stationary": bool(held),
+            frames.append({"index": indices[k + 1], "stationary": motion is CameraMotion.STATIONARY,
+                           "motion": motion.value,
                            "translation_m": float(np.linalg.norm(T[:3, 3])),
                            "rotation_deg": float(np.degrees(rotation_angle(T[:3, :3]))),
                            "raw_pose": [float(v) for v in vector]})

@@ -2,7 +2,7 @@
 
 Sequences: kitti-like and malaga-like drives rendered once into a cache (:mod:`model.synthetic.cache`) with
 the synthetic world's random stops (``stops="auto"``). The seeds are held out: training uses seeds from
-1000 up (``model/assets/default.md``), the classical estimator was tuned on 100-102.
+1000 up (``model/assets/README.md``), the classical estimator was tuned on 100-102.
 
 Estimators, each scored with the KITTI metric without alignment (stereo gives metric scale):
 
@@ -164,7 +164,8 @@ def run_accuracy_bench(checkpoint: Path, variants: Sequence[Path], sequences: Se
                 entry[key] = {"stop_drift_m": drifts, "stop_drift_max_m": max(drifts) if drifts else None,
                               "moving": moving_step_error(gt, result.trajectory), "t_err_pct": report.t_err_pct,
                               "r_err_deg_per_100m": report.r_err_deg_per_100m,
-                              "held_frames": int(sum(f.get("stationary", False) for f in result.frames))}
+                              "held_frames": int(sum(f.get("stationary", False) for f in result.frames)),
+                              "rotation_only_frames": int(sum(f.get("motion") == "rotating" for f in result.frames))}
             stationary.append(entry)
 
     summary = summarise(rows)

@@ -53,9 +53,14 @@ def test_run_with_the_default_checkpoint_uses_the_learned_model(drive_with_a_sto
 def test_stationary_hold_stops_the_drift_and_costs_nothing_on_moving_frames(drive_with_a_stop):
     gt = drive_with_a_stop.ground_truth
     assert ground_truth_stops(gt.T_world_cam), "the drive has a stop"
-    held = LearnedEstimator(DEFAULT_CHECKPOINT, device="cpu").estimate(drive_with_a_stop).trajectory
+    held_result = LearnedEstimator(DEFAULT_CHECKPOINT, device="cpu").estimate(drive_with_a_stop)
+    held = held_result.trajectory
     free = LearnedEstimator(DEFAULT_CHECKPOINT, device="cpu", hold_stationary=False).estimate(
         drive_with_a_stop).trajectory
     assert max(stop_drift_m(gt, held)) < 0.05
+    # the car settles on its suspension after stopping: those frames rotate, and only their position is held
+    settling = [f for f in held_result.frames if f.get("motion") == "rotating"]
+    assert settling and all(f["translation_m"] == 0.0 and f["rotation_deg"] > 0.0 for f in settling)
+    assert held_result.info["rotation_only_frames"] == len(settling)
     moving_held, moving_free = moving_step_error(gt, held), moving_step_error(gt, free)
     assert moving_held["mean_m"] <= moving_free["mean_m"] * 1.01 + 1e-6, (moving_held, moving_free)

@@ -5,9 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from model.geometry import make_transform
-from model.stationary import (MotionEvidence, StationaryConfig, StationaryDetector, evidence_from_displacements,
-                              is_stationary, motion_evidence)
+from model.geometry import euler_to_matrix, make_transform
+from model.stationary import (CameraMotion, MotionEvidence, StationaryConfig, StationaryDetector,
+                              evidence_from_displacements, hold_step, is_stationary, median_parallax_px,
+                              motion_evidence, scale_intrinsics)
 from tests.stereo_scene import StreetRenderer, kitti_like_calibration
 
 
@@ -17,9 +18,11 @@ def renderer() -> StreetRenderer:
 
 
 def _view(renderer: StreetRenderer, z_m: float = 0.0, x_m: float = 0.0, noise: float = 2.0, gain: float = 1.0,
-          offset: float = 0.0, seed: int = 0) -> np.ndarray:
-    """Gray uint8 view from (x, 0, z) looking down +z, with sensor noise (grey levels) and exposure change."""
-    img = renderer.render(make_transform(np.eye(3), [x_m, 0.0, z_m])) * gain + offset
+          offset: float = 0.0, seed: int = 0, pitch_deg: float = 0.0) -> np.ndarray:
+    """Gray uint8 view from (x, 0, z) looking down +z (tilted by ``pitch_deg`` about the camera's x axis), with
+    sensor noise (grey levels) and exposure change."""
+    R = euler_to_matrix(np.radians([pitch_deg, 0.0, 0.0]))
+    img = renderer.render(make_transform(R, [x_m, 0.0, z_m])) * gain + offset
     img = img + np.random.default_rng(seed).normal(0.0, noise, img.shape)
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
@@ -122,3 +125,73 @@ def test_evidence_from_displacements_rescales_to_working_width():
     assert is_stationary(ev, cfg)
     assert not is_stationary(evidence_from_displacements(np.full(10, 0.0), 1280, cfg), cfg)  # too few points
     assert not is_stationary(MotionEvidence(float("inf"), 0, False))
+
+
+def _K(renderer: StreetRenderer) -> np.ndarray:
+    return renderer.calibration.K
+
+
+def test_parallax_of_a_pure_rotation_is_zero_and_of_a_translation_is_not():
+    """Exact projections of street-like points (road and two house fronts): a rotation leaves no parallax,
+    10 cm forward leaves more than the threshold, and the parallax grows with the translation."""
+    rng = np.random.default_rng(0)
+    K = np.array([[360.0, 0.0, 310.0], [0.0, 360.0, 94.0], [0.0, 0.0, 1.0]])
+    road = np.column_stack([rng.uniform(-4, 6, 100), np.full(100, 1.65), rng.uniform(5, 40, 100)])
+    fronts = np.column_stack([rng.choice([-5.0, 7.0], 100), rng.uniform(-4, 1.6, 100), rng.uniform(5, 60, 100)])
+    X_ref = np.vstack([road, fronts])
+
+    def project(X):
+        x = X @ K.T
+        return x[:, :2] / x[:, 2:]
+
+    R = euler_to_matrix(np.radians([0.4, -0.3, 0.2]))
+    assert median_parallax_px(project(X_ref), project(X_ref @ R.T), K) < 1e-6
+    parallax = [median_parallax_px(project(X_ref), project(X_ref @ R.T - [0.0, 0.0, t]), K) for t in (0.05, 0.1, 0.2)]
+    assert parallax[1] > 1.5 * StationaryConfig().max_median_parallax_px
+    assert parallax[0] < parallax[1] < parallax[2]
+
+
+def test_scale_intrinsics_follows_the_resize_convention():
+    K = np.array([[700.0, 0.0, 600.0], [0.0, 700.0, 180.0], [0.0, 0.0, 1.0]])
+    half = scale_intrinsics(K, (360, 1200), (180, 600))
+    assert half[0, 0] == pytest.approx(350.0) and half[1, 1] == pytest.approx(350.0)
+    assert half[0, 2] == pytest.approx(299.75) and half[1, 2] == pytest.approx(89.75)
+
+
+def test_a_camera_that_only_pitches_is_rotating_not_moving(renderer):
+    """A stopped car settling on its suspension: 0.3 degrees of pitch moves the image by about two pixels."""
+    ref, tilted = _view(renderer, seed=1), _view(renderer, pitch_deg=0.3, seed=2)
+    with_K = StationaryDetector(K=_K(renderer))
+    with_K.update_motion(ref)
+    assert with_K.update_motion(tilted) is CameraMotion.ROTATING
+    ev = with_K.last_evidence
+    assert ev.median_displacement_px > 1.0 and ev.median_parallax_px < StationaryConfig().max_median_parallax_px
+    without_K = StationaryDetector()
+    without_K.update(ref)
+    assert without_K.update_motion(tilted) is CameraMotion.MOVING  # no intrinsics: no parallax test
+
+
+def test_forward_and_sideways_motion_with_pitch_is_moving(renderer):
+    for z, x, pitch in ((0.05, 0.0, 0.0), (0.1, 0.0, 0.3), (0.0, 0.05, -0.2)):
+        det = StationaryDetector(K=_K(renderer))
+        det.update_motion(_view(renderer, seed=1))
+        assert det.update_motion(_view(renderer, z_m=z, x_m=x, pitch_deg=pitch, seed=2)) is CameraMotion.MOVING, (
+            z, x, pitch, det.last_evidence)
+
+
+def test_rotation_keeps_the_reference_so_a_creep_behind_it_is_still_caught(renderer):
+    """Pitching while creeping 4 mm per frame: rotating at first, then the parallax adds up to moving."""
+    det = StationaryDetector(K=_K(renderer))
+    motions = [det.update_motion(_view(renderer, z_m=0.004 * i, pitch_deg=0.1 * (i % 3), seed=i))
+               for i in range(40)]
+    assert CameraMotion.ROTATING in motions[1:5]
+    assert CameraMotion.MOVING in motions[1:]
+
+
+def test_hold_step_keeps_what_the_evidence_allows():
+    T = make_transform(euler_to_matrix([0.01, 0.02, 0.0]), [0.1, 0.0, 1.2])
+    np.testing.assert_array_equal(hold_step(T, CameraMotion.STATIONARY), np.eye(4))
+    rotating = hold_step(T, CameraMotion.ROTATING)
+    np.testing.assert_array_equal(rotating[:3, :3], T[:3, :3])
+    np.testing.assert_array_equal(rotating[:3, 3], 0.0)
+    np.testing.assert_array_equal(hold_step(T, CameraMotion.MOVING), T)
