@@ -372,6 +372,19 @@ def test_cli_synth_writes_the_kitti_layout(tmp_path):
     assert bad.exit_code == 2 and "tiff" in bad.output
 
 
+def test_cli_synth_quiet_has_no_progress_bar(tmp_path):
+    from typer.testing import CliRunner
+
+    from services.cli import build_app
+
+    args = ["synth", "--frames", "2", "--size", "48x160", "--stops", "none", "--workers", "1"]
+    loud = CliRunner().invoke(build_app(), args + ["--out", str(tmp_path / "loud")])
+    quiet = CliRunner().invoke(build_app(), args + ["--out", str(tmp_path / "quiet"), "--quiet"])
+    assert loud.exit_code == 0 and quiet.exit_code == 0, (loud.output, quiet.output)
+    assert "pair" in loud.stderr and "synth kitti-like" in loud.stderr
+    assert quiet.stderr == "" and quiet.stdout.startswith("wrote 2 frames")
+
+
 def test_filtered_patterns_equal_brute_force_box_filtering():
     rng = np.random.default_rng(1)
     x = rng.uniform(-40, 40, 400).astype(np.float32)

@@ -101,6 +101,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         suspension: bool = typer.Option(True, "--suspension/--no-suspension", help="pitch/roll from the suspension"),
         sequence_id: str = typer.Option("00", "--sequence", help="KITTI sequence folder name"),
         workers: Optional[int] = typer.Option(None, "--workers", help="render processes (default: up to 2)"),
+        quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
     ) -> None:
         """Render a synthetic stereo driving sequence with exact ground truth."""
         from tqdm import tqdm
@@ -121,7 +122,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         except InputError as exc:
             _fail(str(exc))
         n_workers = workers if workers is not None else _default_workers(frames)
-        with tqdm(total=frames, desc=f"synth {preset} seed {seed}", unit="pair", file=sys.stderr) as bar:
+        with tqdm(total=frames, desc=f"synth {preset} seed {seed}", unit="pair", file=sys.stderr,
+                  disable=quiet) as bar:
             try:
                 path = write_scenario(scenario, out, fmt, sequence_id=sequence_id, flow=flow, workers=n_workers,
                                       progress=lambda done, total: bar.update(done - bar.n))
