@@ -210,18 +210,14 @@ def motion_evidence(reference: np.ndarray, current: np.ndarray,
     ref = prepare_image(reference, config)
     cur = prepare_image(current, config)
     ref_px, cur_px = _track(ref, detect_corners(ref, config), cur, config)
-    return _evidence(ref_px, cur_px, None, config)
+    return _evidence(ref_px, cur_px)
 
 
-def _evidence(ref_px: np.ndarray, cur_px: np.ndarray, K_working: np.ndarray | None,
-              config: StationaryConfig) -> MotionEvidence:
-    """Evidence from matched corners ``(M,2)`` at the working resolution; parallax only with ``K_working``."""
+def _evidence(ref_px: np.ndarray, cur_px: np.ndarray) -> MotionEvidence:
+    """Displacement evidence from matched corners ``(M,2)`` at the working resolution (no parallax)."""
     disp = np.linalg.norm(cur_px - ref_px, axis=1)
     median = float(np.median(disp)) if len(disp) else float("inf")
-    parallax = float("inf")
-    if K_working is not None and len(disp) >= config.min_points:
-        parallax = median_parallax_px(ref_px.astype(np.float64), cur_px.astype(np.float64), K_working)
-    return MotionEvidence(median, int(len(disp)), False, parallax)
+    return MotionEvidence(median, int(len(disp)), False)
 
 
 def evidence_from_displacements(displacements_px: np.ndarray, image_width: int,
@@ -335,12 +331,14 @@ class StationaryDetector:
             self.last_evidence = None
             return CameraMotion.MOVING
         ref_px, cur_px = _track(still.prepared, still.corners, cur, cfg)
-        evidence = _evidence(ref_px, cur_px, None, cfg)
+        evidence = _evidence(ref_px, cur_px)
         if self.K is not None and not is_stationary(evidence, cfg):
-            K_working = scale_intrinsics(self.K, left.shape[:2], cur.shape)
             if self._position is not still:
                 ref_px, cur_px = _track(self._position.prepared, self._position.corners, cur, cfg)
-            evidence = replace(evidence, median_parallax_px=_evidence(ref_px, cur_px, K_working, cfg).median_parallax_px)
+            if len(ref_px) >= cfg.min_points:
+                K_working = scale_intrinsics(self.K, left.shape[:2], cur.shape)
+                parallax = median_parallax_px(ref_px.astype(np.float64), cur_px.astype(np.float64), K_working)
+                evidence = replace(evidence, median_parallax_px=parallax)
         self.last_evidence = evidence
         motion = classify_motion(evidence, cfg)
         if motion is not CameraMotion.STATIONARY:
