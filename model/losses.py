@@ -8,6 +8,8 @@
   ours is the mean width-normalised disparity (an L1 pull towards far depth where the photometric terms
   are silent, e.g. occluded or textureless pixels).
 * :func:`pose_consistency` -- ``L_pc = sum_N ||T' - T||_1`` between TAPE's and F2FPE's pose vectors.
+* :func:`flow_consistency` -- not in the paper: the distance between the rigid flow of (depth, pose) and the
+  measured flow (``LossConfig.rigid_flow``, off by default).
 
 All inputs are float tensors; images in [0,1], shapes in each docstring.
 """
@@ -98,3 +100,11 @@ def pose_consistency(poses_tape: torch.Tensor, poses_pair: torch.Tensor, reducti
     elif reduction != "sum":
         raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
     return per_window.mean()
+
+
+def flow_consistency(rigid: torch.Tensor, measured: torch.Tensor, valid: torch.Tensor,
+                     norm_px: float) -> torch.Tensor:
+    """Mean end-point distance between a rigid flow (from depth and pose) and a measured flow, both
+    ``(B,2,H,W)`` pixels, over ``valid (B,1,H,W)`` pixels, in units of ``norm_px`` pixels (scalar)."""
+    distance = (rigid.float() - measured.float()).norm(dim=1, keepdim=True) / norm_px
+    return masked_mean(distance, valid)

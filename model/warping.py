@@ -111,6 +111,29 @@ def warp_by_pose(source: torch.Tensor, target_depth: torch.Tensor, T_source_targ
     return warped, valid * in_front
 
 
+def rigid_flow(depth: torch.Tensor, T_target_source: torch.Tensor,
+               K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The optical flow a static scene makes when the camera moves: source pixels -> target pixels.
+
+    Args:
+        depth: ``(B,1,H,W)`` metric depth of the *source* view (the flow's first image).
+        T_target_source: ``(B,4,4)`` maps source-camera points into the target camera; for the flow
+            ``F_{t->t+1}`` of a pair whose pose is ``T_t_t1``, that is ``inv(T_t_t1)``.
+        K: ``(B,3,3)`` intrinsics at this resolution.
+
+    Returns ``(flow (B,2,H,W) pixels, valid (B,1,H,W))``: ``valid`` is 1 where the point lands in front of
+    the target camera and inside its image.
+    """
+    b, _, h, w = depth.shape
+    with torch.autocast(device_type=depth.device.type, enabled=False):
+        points = backproject(depth, K)
+        T = T_target_source.float()
+        pixels, in_front = project(T[:, :3, :3] @ points + T[:, :3, 3:], K, h, w)
+    x, y = pixels[:, :1], pixels[:, 1:]
+    inside = ((x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)).to(pixels.dtype)
+    return pixels - pixel_grid(h, w, pixels), in_front * inside
+
+
 def resize_flow(flow: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """Bilinearly resize a pixel flow ``(B,2,h,w)`` to ``size`` and rescale its vectors to the new pixels."""
     h, w = flow.shape[-2:]

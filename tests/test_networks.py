@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -19,7 +20,9 @@ from model.networks.framework import VOFramework
 from model.networks.pwc_net import PWCNet, correlation
 from model.networks.resnet import ResNetEncoder
 from model.networks.tape import TAPE
+from model.synthetic import make_scenario
 from model.training.config import DepthNetConfig, IFGConfig, ModelConfig, PoseNetConfig, TAPEConfig, preset
+from model.training.data import resize_rgb
 from model.training.objective import Batch, framework_losses
 from services.cli import build_app
 
@@ -115,15 +118,41 @@ def test_correlation_peaks_at_the_true_shift():
     assert divmod(best, 9) == (1 + 4, -2 + 4)
 
 
+@pytest.mark.parametrize("upsample", [1, 2])
 @pytest.mark.parametrize("h,w", SIZES)
-def test_dis_flow_recovers_a_shift_without_gradient(h, w):
+def test_dis_flow_recovers_a_shift_without_gradient(h, w, upsample):
     base = _images(1, h + 8, w + 8)
     base = torch.nn.functional.avg_pool2d(base, 3, 1, 1)  # smoother texture tracks better
     img0, img1 = base[..., 4:4 + h, 4:4 + w], base[..., 4:4 + h, 2:2 + w]  # content moves 2 px right
-    flow = DISFlow("medium")(img0, img1)
+    flow = DISFlow("medium", upsample)(img0, img1)  # in input pixels whatever the upsampling
     assert flow.shape == (1, 2, h, w) and not flow.requires_grad
     inner = flow[:, :, 8:-8, 8:-8]
     assert abs(float(inner[:, 0].median()) - 2.0) < 0.3 and abs(float(inner[:, 1].median())) < 0.3
+
+
+def test_dis_upsampling_halves_the_flow_error_on_a_fast_rendered_road():
+    """The cpu preset's IFG setting: on a real rendered pair at 1.1 m/frame, shrunk 192x640 -> 96x320 as the
+    trainer does, DIS on 2x upsampled images has under 0.75x the median end-point error of plain DIS."""
+    scenario = make_scenario("kitti-like", 60, 7, size=(192, 640), stops="none")
+    view, nxt = scenario.render(40, with_flow=True), scenario.render(41, with_flow=False)
+    step = np.linalg.inv(scenario.ground_truth.T_world_cam[40]) @ scenario.ground_truth.T_world_cam[41]
+    assert np.linalg.norm(step[:3, 3]) > 0.9  # a fast frame: the case DIS at this size gets wrong
+    true_flow = cv2.resize(view.flow_px, (320, 96), interpolation=cv2.INTER_AREA) / 2.0
+    valid = cv2.resize(view.flow_valid.astype(np.float32), (320, 96), interpolation=cv2.INTER_AREA) == 1.0
+
+    def as_tensor(rgb):
+        return torch.from_numpy(resize_rgb(rgb, 320, 96)).permute(2, 0, 1)[None].float() / 255.0
+
+    median_epe = {}
+    for upsample in (1, 2):
+        flow = DISFlow("medium", upsample)(as_tensor(view.left), as_tensor(nxt.left))[0].permute(1, 2, 0).numpy()
+        median_epe[upsample] = float(np.median(np.linalg.norm(flow - true_flow, axis=2)[valid]))
+    assert median_epe[2] < 0.75 * median_epe[1] and median_epe[2] < 0.5, median_epe
+
+
+def test_dis_rejects_a_bad_upsampling_factor():
+    with pytest.raises(ValueError, match="upsample"):
+        DISFlow("fast", 0)
 
 
 @pytest.mark.parametrize("h,w", SIZES)
@@ -205,6 +234,26 @@ def test_gradients_reach_every_learnable_parameter(ifg, ablation):
     assert dead == []
     if ifg == "pwc":
         assert any(name.startswith("pose_net.ifg.") for name in learnable)
+
+
+def test_rigid_flow_term_trains_the_pose_and_leaves_the_depth_net_alone():
+    cfg = tiny_model_config(tape=False)
+    b, n, h, w = 1, 3, cfg.height, cfg.width
+    batch = Batch(torch.rand(b, n, 3, h, w), torch.rand(b, n, 3, h, w), _K(b, h, w), torch.full((b,), 0.5))
+    grads = {}
+    for weight in (0.0, 1.0):
+        torch.manual_seed(0)
+        net = VOFramework(cfg).train()
+        loss_cfg = preset("cpu").loss.model_copy(update={"rigid_flow": weight})
+        out = framework_losses(net, batch, loss_cfg, "full")
+        out.total.backward()
+        assert ("rigid_flow" in out.terms) == (weight > 0) and out.terms.get("rigid_flow", 1.0) > 0.0
+        grads[weight] = {name: p.grad.clone() for name, p in net.named_parameters() if p.grad is not None}
+    for name, grad in grads[0.0].items():
+        if name.startswith("depth_net."):
+            torch.testing.assert_close(grads[1.0][name], grad)
+    pose_head = "pose_net.pose_estimator.translation.4.weight"
+    assert not torch.allclose(grads[1.0][pose_head], grads[0.0][pose_head])
 
 
 def test_depth_stage_trains_only_the_depth_net():

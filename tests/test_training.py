@@ -14,7 +14,7 @@ from model.checkpoint import read_checkpoint
 from model.errors import InputError
 from model.inference import LearnedEstimator
 from model.synthetic import make_sequence
-from model.training.config import DataConfig, ModelConfig, OptimConfig, TrainConfig, preset
+from model.training.config import DataConfig, IFGConfig, ModelConfig, OptimConfig, TrainConfig, preset
 from model.training.data import FrameStore, WindowSampler, open_training_sequences
 from model.training.schedule import StagedSchedule
 from model.training.trainer import CHECKPOINT_NAME, CONFIG_NAME, LOG_NAME, Trainer
@@ -49,6 +49,22 @@ def test_presets_validate_and_round_trip_through_json():
         ModelConfig(height=100, width=320)
     with pytest.raises(ValueError, match="extra"):
         TrainConfig.model_validate({"steps": 3, "stpes": 4})
+
+
+def test_configs_saved_before_dis_upsampling_keep_plain_dis():
+    """A checkpoint config written before ``dis_upsample`` existed builds the IFG it was trained with."""
+    from model.networks.framework import build_ifg
+
+    saved = json.loads(preset("cpu").to_json())
+    del saved["model"]["ifg"]["dis_upsample"]
+    saved["model"]["ifg"]["dis_preset"] = "fast"
+    old = TrainConfig.from_json(json.dumps(saved))
+    ifg = build_ifg(old.model)
+    assert (ifg.preset, ifg.upsample) == ("fast", 1)
+    new = build_ifg(preset("cpu").model)
+    assert (new.preset, new.upsample) == ("medium", 2)
+    with pytest.raises(ValueError, match="dis_upsample"):
+        IFGConfig(dis_upsample=0)
 
 
 def test_pose_consistency_weight_follows_the_paper():

@@ -7,11 +7,12 @@ import pytest
 import torch
 
 from model.geometry import se3_inverse
-from model.losses import (disparity_regularisation, edge_aware_smoothness, left_right_consistency, masked_mean,
-                          photometric_error, pose_consistency, ssim)
+from model.losses import (disparity_regularisation, edge_aware_smoothness, flow_consistency, left_right_consistency,
+                          masked_mean, photometric_error, pose_consistency, ssim)
 from model.training.config import LossConfig
 from model.training.objective import image_pyramid, scale_intrinsics, stereo_terms
-from model.warping import backproject, project, resize_flow, warp_by_disparity, warp_by_flow, warp_by_pose
+from model.warping import (backproject, project, resize_flow, rigid_flow, warp_by_disparity, warp_by_flow,
+                           warp_by_flow_masked, warp_by_pose)
 from tests import plane_scene as ps
 
 CALIB = ps.calibration(160, 96)
@@ -99,6 +100,28 @@ def test_flow_warp_with_the_true_flow():
     half = resize_flow(flow_1_to_0, (48, 80))
     torch.testing.assert_close(half[0, :, 10, 20], flow_1_to_0[0, :, 20:22, 40:42].mean(dim=(1, 2)) / 2,
                                atol=0.05, rtol=0.05)
+
+
+def test_rigid_flow_of_the_true_depth_and_pose_is_the_optical_flow():
+    T_1_0 = torch.from_numpy(se3_inverse(T_0_1)).float()[None]  # frame-0 points into frame 1
+    flow_0_to_1, valid = rigid_flow(_depth(D0), T_1_0, K)
+    assert flow_0_to_1.shape == (1, 2, *D0.shape) and 0.5 < float(valid.mean()) < 1.0  # some leave the image
+    synthesised, _ = warp_by_flow_masked(_t(I1), flow_0_to_1)  # I_0(x) = I_1(x + F_{0->1}(x))
+    assert float(masked_mean(photometric_error(synthesised, _t(I0)), valid)) < 2e-3
+    assert float(flow_consistency(flow_0_to_1, flow_0_to_1, valid, 6.4)) == 0.0
+
+
+def test_flow_consistency_pulls_the_pose_from_far_away():
+    """Where the photometric pose term has no slope (a pose 0.5 m off), the rigid-flow term still points to
+    the truth; at the truth it is zero."""
+    from model.geometry_torch import pose_vector_to_matrix, se3_inverse as se3_inverse_torch
+
+    measured, valid = rigid_flow(_depth(D0), torch.from_numpy(se3_inverse(T_0_1)).float()[None], K)
+    vector = torch.tensor([[0.0, 0.03, 0.0, 0.1, 0.0, 0.1]], requires_grad=True)  # T_0_1 with tz 0.1, not 0.6
+    rigid, valid_rigid = rigid_flow(_depth(D0), se3_inverse_torch(pose_vector_to_matrix(vector)), K)
+    term = flow_consistency(rigid, measured, valid_rigid * valid, 6.4)
+    term.backward()
+    assert float(term.detach()) > 0.1 and vector.grad[0, 5] < 0  # more tz lowers it
 
 
 def test_smoothness_regularisation_and_pose_consistency_terms():

@@ -5,6 +5,14 @@ differentiable: its output carries no gradient and it never learns (F2FPE's Fina
 it). Its FLOPs are not counted by torch's FLOP counter, and our benchmark reports it as 0 GFLOP.
 
 Flow convention as :class:`model.networks.pwc_net.PWCNet`: ``F_{0->1}`` in input pixels.
+
+``upsample``: DIS matches fixed-size patches (8 px for ``fast``, 12 px for ``medium``), which at the ``cpu``
+preset's 96x320 input cover a large part of the road and smear the fast motion near the car. Computing the flow
+on images upsampled ``k`` times (bilinear), then area-averaging it back and dividing by ``k``, shrinks each
+patch's footprint ``k`` times. Measured on a rendered kitti-like drive (seed 1, 800 frames) by solving PnP
+from the flow and the renderer's exact depth at 96x320: t_err 15.2 % (``fast``), 5.4 % (``medium``),
+2.3 % (``medium``, ``upsample=2``), and 1.3 % from ``medium`` on the 188x620 render itself. Cost per pair on
+one core: 0.5, 5 and 12 ms.
 """
 
 from __future__ import annotations
@@ -21,13 +29,17 @@ class DISFlow(nn.Module):
 
     Args:
         preset: OpenCV DIS preset, ``ultrafast``, ``fast`` or ``medium``.
+        upsample: compute the flow at this many times the input size (see the module doc); 1 for none.
     """
 
-    def __init__(self, preset: str = "fast") -> None:
+    def __init__(self, preset: str = "fast", upsample: int = 1) -> None:
         super().__init__()
         if preset not in PRESETS:
             raise ValueError(f"DIS preset must be one of {PRESETS}, got {preset!r}")
+        if not isinstance(upsample, int) or upsample < 1:
+            raise ValueError(f"DIS upsample must be an integer >= 1, got {upsample!r}")
         self.preset = preset
+        self.upsample = upsample
         self._dis = None  # created on first use: the OpenCV object cannot be pickled or deep-copied
 
     def _flow_engine(self):
@@ -51,9 +63,21 @@ class DISFlow(nn.Module):
         gray = torch.einsum("bchw,c->bhw", images.detach().float(), weights)
         return (gray.clamp(0, 1) * 255.0 + 0.5).to(torch.uint8).cpu().numpy()
 
+    def _flow(self, gray0: np.ndarray, gray1: np.ndarray) -> np.ndarray:
+        """Gray ``(H,W)`` uint8 pair -> flow ``(H,W,2)`` float32 pixels at that size."""
+        import cv2
+
+        engine = self._flow_engine()
+        if self.upsample == 1:
+            return engine.calc(gray0, gray1, None)
+        h, w = gray0.shape
+        big = (w * self.upsample, h * self.upsample)
+        flow = engine.calc(cv2.resize(gray0, big, interpolation=cv2.INTER_LINEAR),
+                           cv2.resize(gray1, big, interpolation=cv2.INTER_LINEAR), None)
+        return cv2.resize(flow, (w, h), interpolation=cv2.INTER_AREA) / np.float32(self.upsample)
+
     @torch.no_grad()
     def forward(self, img0: torch.Tensor, img1: torch.Tensor) -> torch.Tensor:
-        engine = self._flow_engine()
         g0, g1 = self.to_gray_u8(img0), self.to_gray_u8(img1)
-        flows = np.stack([engine.calc(a, b, None) for a, b in zip(g0, g1)])  # (B,H,W,2)
+        flows = np.stack([self._flow(a, b) for a, b in zip(g0, g1)])  # (B,H,W,2)
         return torch.from_numpy(flows).permute(0, 3, 1, 2).to(device=img0.device, dtype=torch.float32)

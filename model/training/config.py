@@ -53,6 +53,7 @@ class IFGConfig(_Config):
     pwc_context_widths: tuple[int, int, int, int, int, int] = (128, 128, 128, 96, 64, 32)
     search_range: int = 4
     dis_preset: Literal["ultrafast", "fast", "medium"] = "fast"
+    dis_upsample: int = Field(1, ge=1, le=4)
 
 
 class PoseNetConfig(_Config):
@@ -135,6 +136,11 @@ class LossConfig(_Config):
         backward_pairs: run the pair network on the reversed pairs too (its own backward pose and flow);
             when False the backward pose synthesis uses the inverse of the forward pose and the flow
             synthesis runs forward only (half the pair-network cost).
+        rigid_flow: weight of a term beyond the paper (0 turns it off): the end-point distance, in units of
+            ``flow_norm * width`` pixels, between the rigid flow that F2FPE's pose and the first frame's
+            (detached) DepthNet depth predict and the IFG's measured flow (detached), at full resolution.
+            Only the pose learns from it. The photometric pose term only pulls a pose towards the truth from
+            within about a pixel of image texture; this one pulls from any distance.
     """
 
     alpha: float = 0.85
@@ -147,6 +153,7 @@ class LossConfig(_Config):
     backward_pairs: bool = True
     tape_synthesis: bool = True
     automask: bool = False
+    rigid_flow: float = Field(0.0, ge=0.0)
 
     def pose_consistency_weight(self, ablation: str) -> float:
         if self.pose_consistency is not None:
@@ -228,8 +235,10 @@ def preset(name: str) -> TrainConfig:
     the paper's seven-layer FE, TAPE on ResNet-50 with d_model 512 and 2 heads of 256, window 3, batch 4,
     Adam (0.9, 0.999) at 2e-4 halved every 1/5 of the iterations (~40 KITTI epochs).
 
-    ``cpu``: 96x320 input, ResNet-18 DepthNet at a quarter width, DIS IFG (no weights), narrow F2FPE with
-    intrinsics channels, a ResNet-18 TAPE at a quarter width with d_model 128; 1600 steps (400 DepthNet-only
+    ``cpu``: 96x320 input, ResNet-18 DepthNet at a quarter width, DIS IFG (no weights; the ``medium`` preset
+    on 2x upsampled images, see :mod:`model.networks.dis_flow`), narrow F2FPE with intrinsics channels, a
+    ResNet-18 TAPE at a quarter width with d_model 128; the rigid-flow term at 0.2 (beyond the paper, see
+    :class:`LossConfig`); 1600 steps (400 DepthNet-only
     at ~1 step/s, 1200 full at ~0.4 step/s on 2 cores: about an hour).
     """
     if name == "paper":
@@ -240,13 +249,14 @@ def preset(name: str) -> TrainConfig:
             model=ModelConfig(
                 height=96, width=320,
                 depth=DepthNetConfig(encoder_depth=18, encoder_width=16, decoder_widths=(8, 16, 32, 64, 128)),
-                ifg=IFGConfig(kind="dis", trainable=False, dis_preset="fast"),
+                ifg=IFGConfig(kind="dis", trainable=False, dis_preset="medium", dis_upsample=2),
                 pose=PoseNetConfig(encoder_widths=(16, 32, 64, 96, 128, 128, 128),
                                    ffg_widths=(128, 128, 96, 64, 32, 16, 8), pool_grid=(1, 3), fc_hidden=256,
                                    intrinsics_channels=True),
                 tape_net=TAPEConfig(encoder_depth=18, encoder_width=16, d_model=128, heads=2, d_k=64, d_v=64,
                                     d_ff=256),
             ),
+            loss=LossConfig(rigid_flow=0.2),
             steps=1600,
             depth_fraction=0.25,
             checkpoint_every=100,

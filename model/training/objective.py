@@ -14,6 +14,8 @@ For a window of ``n`` frames (``N = n - 1`` pairs) and a batch of ``B`` windows:
 * TAPE reads the window's DF-Groups (left inverse depth of t and t+1, forward flow) and predicts the
   window's forward poses; ``L_pc`` ties them to the pair network's, and (``tape_synthesis``) they also
   synthesise frame t+1 from frame t.
+* Beyond the paper, off unless ``rigid_flow > 0``: the rigid flow of each pair's pose and its first frame's
+  depth is pulled towards the IFG's flow (:func:`model.losses.flow_consistency`).
 
 ``L_all = L_is + l_pc L_pc + l_sm L_sm + l_lr L_lr + l_reg L_reg`` with ``L_is`` the sum of the synthesis
 terms (each averaged over its scales). Stage ``depth`` keeps only the stereo terms.
@@ -27,13 +29,13 @@ import torch
 import torch.nn.functional as F
 
 from model.geometry_torch import pose_vector_to_matrix, rotation_angle, se3_inverse
-from model.losses import (disparity_regularisation, edge_aware_smoothness, left_right_consistency, masked_mean,
-                          photometric_error, pose_consistency)
+from model.losses import (disparity_regularisation, edge_aware_smoothness, flow_consistency, left_right_consistency,
+                          masked_mean, photometric_error, pose_consistency)
 from model.networks.depth_net import disparity_to_depth
 from model.networks.framework import VOFramework, flow_scale_px
 from model.networks.tape import make_df_groups
 from model.training.config import LossConfig
-from model.warping import resize_flow, warp_by_disparity, warp_by_flow, warp_by_pose
+from model.warping import resize_flow, rigid_flow, warp_by_disparity, warp_by_flow, warp_by_pose
 
 
 @dataclass
@@ -129,6 +131,19 @@ def _flow_synthesis(flows: list[torch.Tensor], img0: list[torch.Tensor], img1: l
     return total / len(flows)
 
 
+def _rigid_flow_term(left_disp: torch.Tensor, measured: torch.Tensor, pose: torch.Tensor, K: torch.Tensor,
+                     baseline_m: torch.Tensor, norm_px: float) -> torch.Tensor:
+    """``LossConfig.rigid_flow``'s term for the directed pairs (forward, then backward if present).
+
+    ``left_disp (b,n,1,H,W)`` scale-0 disparities of the window's frames; ``measured (R,2,H,W)`` each pair's
+    flow ``F_{first->second}``; ``pose (R,6)`` each pair's ``T_first_second``; ``K (R,3,3)``, ``baseline_m (R,)``.
+    """
+    firsts = torch.cat([left_disp[:, :-1].flatten(0, 1), left_disp[:, 1:].flatten(0, 1)])[: len(pose)].detach()
+    depth = disparity_to_depth(firsts, K[:, 0, 0], baseline_m, firsts.shape[-1])
+    rigid, valid = rigid_flow(depth, se3_inverse(pose_vector_to_matrix(pose)), K)
+    return flow_consistency(rigid, measured, valid, norm_px)
+
+
 def stereo_terms(disps: list[torch.Tensor], lefts: list[torch.Tensor], rights: list[torch.Tensor],
                  cfg: LossConfig) -> dict[str, torch.Tensor]:
     """Stereo synthesis, left-right, smoothness and regularisation terms for DepthNet outputs ``disps``
@@ -195,6 +210,10 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
         if out.flows is not None:
             terms["flow"] = _flow_synthesis(out.flows, flow_targets, flow_sources, cfg)
             total = total + terms["flow"]
+        if cfg.rigid_flow > 0.0 and out.initial_flow is not None:
+            terms["rigid_flow"] = _rigid_flow_term(left_disps[0], out.initial_flow.detach(), out.pose[:run].float(),
+                                                   K_pairs[:run], base_pairs[:run], flow_scale_px(net.config))
+            total = total + cfg.rigid_flow * terms["rigid_flow"]
         if out.initial_flow is not None and out.initial_flow.requires_grad:
             terms["initial_flow"] = _flow_synthesis([out.initial_flow], flow_targets, flow_sources, cfg)
             total = total + terms["initial_flow"]
