@@ -87,6 +87,19 @@ def project(points: torch.Tensor, K: torch.Tensor, height: int, width: int,
     return pixels.reshape(b, 2, height, width), in_front.reshape(b, 1, height, width)
 
 
+def reproject(depth: torch.Tensor, T_other_this: torch.Tensor, K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where each pixel of a view with depth ``depth (B,1,H,W)`` metres lands in another camera.
+
+    ``T_other_this (B,4,4)`` maps this view's camera points into the other camera; ``K (B,3,3)`` is shared.
+    Returns ``(pixels (B,2,H,W), in_front (B,1,H,W))``, computed in fp32.
+    """
+    h, w = depth.shape[-2:]
+    with torch.autocast(device_type=depth.device.type, enabled=False):
+        points = backproject(depth, K)
+        T = T_other_this.float()
+        return project(T[:, :3, :3] @ points + T[:, :3, 3:], K, h, w)
+
+
 def warp_by_pose(source: torch.Tensor, target_depth: torch.Tensor, T_source_target: torch.Tensor,
                  K: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Synthesise the target view from ``source (B,C,H,W)`` using the target's depth and the relative pose.
@@ -101,12 +114,7 @@ def warp_by_pose(source: torch.Tensor, target_depth: torch.Tensor, T_source_targ
     ``p_s ~ K T_source_target D_t(p_t) K^-1 p_t``. To synthesise frame t+1 from frame t, pass
     ``source = I_t``, the depth of t+1 and ``T_t_t1``.
     """
-    b, _, h, w = target_depth.shape
-    with torch.autocast(device_type=target_depth.device.type, enabled=False):  # geometry stays in fp32
-        points = backproject(target_depth, K)
-        T = T_source_target.float()
-        moved = T[:, :3, :3] @ points + T[:, :3, 3:]
-        pixels, in_front = project(moved, K, h, w)
+    pixels, in_front = reproject(target_depth, T_source_target, K)
     warped, valid = sample_at(source, pixels)
     return warped, valid * in_front
 
@@ -124,11 +132,8 @@ def rigid_flow(depth: torch.Tensor, T_target_source: torch.Tensor,
     Returns ``(flow (B,2,H,W) pixels, valid (B,1,H,W))``: ``valid`` is 1 where the point lands in front of
     the target camera and inside its image.
     """
-    b, _, h, w = depth.shape
-    with torch.autocast(device_type=depth.device.type, enabled=False):
-        points = backproject(depth, K)
-        T = T_target_source.float()
-        pixels, in_front = project(T[:, :3, :3] @ points + T[:, :3, 3:], K, h, w)
+    h, w = depth.shape[-2:]
+    pixels, in_front = reproject(depth, T_target_source, K)
     x, y = pixels[:, :1], pixels[:, 1:]
     inside = ((x >= 0) & (x <= w - 1) & (y >= 0) & (y <= h - 1)).to(pixels.dtype)
     return pixels - pixel_grid(h, w, pixels), in_front * inside
