@@ -12,14 +12,31 @@ from tests.service_inputs import folder_sequence, sequence_zip
 SMALL = {"estimator": "classical", "outputs": {"mcap": False, "html": False, "plots": False}}
 
 
-def _wait_batch(client, batch_id: str, timeout: float = 150.0) -> dict:
+def _wait_batch(client, batch_id: str, timeout: float = 150.0, explain=lambda batch: "") -> dict:
+    """The batch once finished; on timeout, fails with its counts and ``explain(batch)``."""
     deadline = time.monotonic() + timeout
     while True:
         batch = client.get(f"/v1/batches/{batch_id}").json()
         if batch["finished"]:
             return batch
-        assert time.monotonic() < deadline, f"batch unfinished after {timeout} s: {batch['counts']}"
+        assert time.monotonic() < deadline, f"batch unfinished after {timeout} s: {batch['counts']}\n{explain(batch)}"
         time.sleep(0.1)
+
+
+def _broker_state(settings, workers, batch: dict) -> str:
+    """Where the unfinished jobs of ``batch`` are: their records, the broker's queue and unacked messages, and
+    the end of each worker's log (an intermittent stuck job was seen once in CI; this is what to look at)."""
+    store = JobStore(settings)
+    stuck = [store.get(row["job_id"]) for row in batch["jobs"] if row["status"] in ("queued", "running")]
+    unacked = store.redis.hgetall("unacked")
+    lines = [f"queue depth {store.queue_depth()}, unacked messages {len(unacked)}"]
+    for record in stuck:
+        in_unacked = any(record.id.encode() in message for message in unacked.values())
+        lines.append(f"job {record.id}: {record.status}, attempts {record.attempts}, worker {record.worker}, "
+                     f"message unacked: {in_unacked}")
+    for proc in workers.processes:
+        lines.append(f"--- worker pid {proc.pid} (exit {proc.poll()}):\n{workers.log(proc)[-3000:]}")
+    return "\n".join(lines)
 
 
 def test_a_batch_of_20_small_jobs_on_two_worker_processes(api, isolated_settings, worker_processes):
@@ -36,7 +53,7 @@ def test_a_batch_of_20_small_jobs_on_two_worker_processes(api, isolated_settings
         assert response.headers["location"] == f"/v1/batches/{batch['id']}"
         assert len(batch["job_ids"]) == 20 == len(set(batch["job_ids"]))
         assert sum(batch["counts"].values()) == 20
-        final = _wait_batch(client, batch["id"])
+        final = _wait_batch(client, batch["id"], explain=lambda b: _broker_state(settings, worker_processes, b))
         assert final["counts"] == {"queued": 0, "running": 0, "succeeded": 20, "failed": 0, "cancelled": 0}
         assert [row["job_id"] for row in final["jobs"]] == batch["job_ids"]
         for row, uri in zip(final["jobs"], uris):

@@ -256,6 +256,25 @@ def test_rigid_flow_term_trains_the_pose_and_leaves_the_depth_net_alone():
     assert not torch.allclose(grads[1.0][pose_head], grads[0.0][pose_head])
 
 
+def test_rigid_flow_tape_adds_the_term_for_tapes_poses():
+    cfg = tiny_model_config(tape=True)
+    b, n, h, w = 1, 3, cfg.height, cfg.width
+    batch = Batch(torch.rand(b, n, 3, h, w), torch.rand(b, n, 3, h, w), _K(b, h, w), torch.full((b,), 0.5))
+    grads, terms = {}, {}
+    for on in (False, True):
+        torch.manual_seed(0)
+        net = VOFramework(cfg).train()
+        loss_cfg = preset("cpu").loss.model_copy(update={"rigid_flow": 1.0, "rigid_flow_tape": on})
+        out = framework_losses(net, batch, loss_cfg, "full")
+        out.total.backward()
+        terms[on] = out.terms
+        grads[on] = {name: p.grad.clone() for name, p in net.named_parameters() if p.grad is not None}
+    assert "tape_rigid_flow" not in terms[False] and terms[True]["tape_rigid_flow"] > 0.0
+    assert terms[True]["rigid_flow"] == terms[False]["rigid_flow"]  # F2FPE's own term is unchanged
+    tape_head = [name for name in grads[True] if name.startswith("tape.")][-1]
+    assert not torch.allclose(grads[True][tape_head], grads[False][tape_head])
+
+
 def test_depth_stage_trains_only_the_depth_net():
     cfg = tiny_model_config()
     net = VOFramework(cfg).train()

@@ -10,14 +10,18 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from model.camera import StereoCalibration
 from model.checkpoint import read_checkpoint
 from model.errors import InputError
+from model.geometry import make_transform, matrix_to_pose_vector
 from model.inference import LearnedEstimator
+from model.losses import masked_mean, photometric_error
 from model.synthetic import make_sequence
 from model.training.config import DataConfig, IFGConfig, ModelConfig, OptimConfig, TrainConfig, preset
-from model.training.data import FrameStore, WindowSampler, open_training_sequences
+from model.training.data import FrameStore, WindowSampler, mirror_window, open_training_sequences
 from model.training.schedule import StagedSchedule
 from model.training.trainer import CHECKPOINT_NAME, CONFIG_NAME, LOG_NAME, Trainer
+from model.warping import warp_by_disparity, warp_by_pose
 from services.cli import build_app
 from tests import plane_scene as ps
 from tests.test_networks import tiny_model_config
@@ -122,6 +126,46 @@ def test_window_sampler_batches_and_augments_all_images_of_a_window_alike():
     torch.testing.assert_close(mean_ratio_left, mean_ratio_right, atol=0.05, rtol=0.05)
     with pytest.raises(InputError, match="too short"):
         WindowSampler([store], DataConfig(window=7))
+
+
+def test_a_mirrored_window_is_the_mirror_world_seen_through_the_same_rig():
+    """Flipped and swapped images, ``cx' = W-1-cx`` and ``M T M``: the pose and stereo warps of the mirrored
+    window reconstruct its images (with the true depth), and the unmirrored pose does not."""
+    calib = StereoCalibration(fx=128.0, fy=128.0, cx=70.0, cy=47.5, baseline_m=0.5, width=160, height=96)
+    T_0_1 = ps.pose(ry=0.03, tz=0.6, tx=0.1)
+    T_left_right = make_transform(np.eye(3), [calib.baseline_m, 0.0, 0.0])
+    views = [[ps.render(T, calib) for T in (T_world, T_world @ T_left_right)] for T_world in (np.eye(4), T_0_1)]
+    frames = np.array([[(rgb * 255 + 0.5).astype(np.uint8) for rgb, _ in frame] for frame in views])
+    mirrored, K_m, T_m = mirror_window(frames, calib.K, T_0_1[None])
+    np.testing.assert_array_equal(mirrored[1, 0], frames[1, 1, :, ::-1])  # new left = flipped right
+    assert K_m[0, 2] == 159 - 70.0 and K_m[1, 2] == calib.cy
+    rx, ry, rz, tx, ty, tz = matrix_to_pose_vector(T_m[0])
+    assert ry == pytest.approx(-0.03) and tx == pytest.approx(-0.1) and tz == pytest.approx(0.6)
+    image = (lambda a: torch.from_numpy(np.ascontiguousarray(a)).permute(2, 0, 1)[None].float() / 255.0)
+    depth_new_left_1 = torch.from_numpy(views[1][1][1][:, ::-1].copy())[None, None].float()
+
+    def pose_error(T: np.ndarray, K: np.ndarray) -> float:
+        synthesised, valid = warp_by_pose(image(mirrored[0, 0]), depth_new_left_1, torch.from_numpy(T).float()[None],
+                                          torch.from_numpy(K).float()[None])
+        return float(masked_mean(photometric_error(synthesised, image(mirrored[1, 0])), valid))
+
+    assert pose_error(T_m[0], K_m) < 5e-3 < pose_error(T_0_1, calib.K)
+    disparity_px = calib.fx * calib.baseline_m / depth_new_left_1
+    left_hat, valid = warp_by_disparity(image(mirrored[1, 1]), -disparity_px)
+    assert float(masked_mean(photometric_error(left_hat, image(mirrored[1, 0])), valid)) < 5e-3
+
+
+def test_the_sampler_mirrors_windows_with_mirror_prob():
+    store = FrameStore.from_sequence(ps.sequence(frames=6, width=160, height=64), 64, 160)
+    plain = WindowSampler([store], DataConfig(window=3, augment_prob=0.0), seed=3).sample(4)
+    mirrored = WindowSampler([store], DataConfig(window=3, augment_prob=0.0, mirror_prob=1.0), seed=3).sample(4)
+    torch.testing.assert_close(mirrored.left, plain.right.flip(-1))
+    torch.testing.assert_close(mirrored.right, plain.left.flip(-1))
+    torch.testing.assert_close(mirrored.K[:, 0, 2], 159 - plain.K[:, 0, 2])
+    torch.testing.assert_close(mirrored.T_gt[..., 0, 2], -plain.T_gt[..., 0, 2])  # the turn changes side
+    assert bool((plain.T_gt[..., 0, 2] > 0).all())
+    half = WindowSampler([store], DataConfig(window=3, augment_prob=0.0, mirror_prob=0.5), seed=3).sample(64)
+    assert 0.25 < float((half.T_gt[:, 0, 0, 2] < 0).float().mean()) < 0.75
 
 
 def test_synthetic_specs_open_through_make_sequence():

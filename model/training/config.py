@@ -141,6 +141,9 @@ class LossConfig(_Config):
             (detached) DepthNet depth predict and the IFG's measured flow (detached), at full resolution.
             Only the pose learns from it. The photometric pose term only pulls a pose towards the truth from
             within about a pixel of image texture; this one pulls from any distance.
+        rigid_flow_tape: apply the rigid-flow term to TAPE's poses too (same weight). Without it TAPE learns
+            its poses only from the photometric terms and ``L_pc``, and ``L_pc`` then pulls F2FPE towards a
+            weaker estimate (measured: TAPE's own poses 30.9 % t_err against F2FPE's 14.6 %).
     """
 
     alpha: float = 0.85
@@ -154,6 +157,7 @@ class LossConfig(_Config):
     tape_synthesis: bool = True
     automask: bool = False
     rigid_flow: float = Field(0.0, ge=0.0)
+    rigid_flow_tape: bool = False
 
     def pose_consistency_weight(self, ablation: str) -> float:
         if self.pose_consistency is not None:
@@ -176,6 +180,12 @@ class DataConfig(_Config):
 
     Augmentation (one draw per window, applied to all its images alike, with probability ``augment_prob``):
     brightness factor, gamma and per-channel colour factors drawn uniformly from the given ranges.
+
+    ``mirror_prob`` (beyond the paper; monodepth flips its stereo pairs the same way): with this probability a
+    window is mirrored left-right: every image is flipped horizontally and the left and right images swap
+    roles, which is exactly what the mirrored world looks like through the same rig. Turns to one side
+    become turns to the other (yaw, roll and sideways translation change sign), so a training set whose
+    drives turn mostly one way still teaches both.
     """
 
     window: int = 3
@@ -184,6 +194,7 @@ class DataConfig(_Config):
     brightness: tuple[float, float] = (0.8, 1.2)
     gamma: tuple[float, float] = (0.8, 1.2)
     colour: tuple[float, float] = (0.8, 1.2)
+    mirror_prob: float = Field(0.0, ge=0.0, le=1.0)
 
     @model_validator(mode="after")
     def _check(self) -> "DataConfig":
@@ -237,8 +248,9 @@ def preset(name: str) -> TrainConfig:
 
     ``cpu``: 96x320 input, ResNet-18 DepthNet at a quarter width, DIS IFG (no weights; the ``medium`` preset
     on 2x upsampled images, see :mod:`model.networks.dis_flow`), narrow F2FPE with intrinsics channels, a
-    ResNet-18 TAPE at a quarter width with d_model 128; the rigid-flow term at 0.2 (beyond the paper, see
-    :class:`LossConfig`); 1600 steps (400 DepthNet-only
+    ResNet-18 TAPE at a quarter width with d_model 128; the rigid-flow term at 0.2 on both pose estimators
+    and mirrored windows half the time (both beyond the paper, see :class:`LossConfig` and
+    :class:`DataConfig`); 1600 steps (400 DepthNet-only
     at ~1 step/s, 1200 full at ~0.4 step/s on 2 cores: about an hour).
     """
     if name == "paper":
@@ -256,7 +268,8 @@ def preset(name: str) -> TrainConfig:
                 tape_net=TAPEConfig(encoder_depth=18, encoder_width=16, d_model=128, heads=2, d_k=64, d_v=64,
                                     d_ff=256),
             ),
-            loss=LossConfig(rigid_flow=0.2),
+            loss=LossConfig(rigid_flow=0.2, rigid_flow_tape=True),
+            data=DataConfig(mirror_prob=0.5),
             steps=1600,
             depth_fraction=0.25,
             checkpoint_every=100,

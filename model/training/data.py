@@ -4,7 +4,7 @@ A :class:`StereoSequence` streams; training needs random access. :class:`FrameSt
 once, resizes every stereo pair to the network input size and keeps the frames as uint8 ``(n,2,H,W,3)``,
 in memory or in a memory-mapped file under ``cache_dir`` (reused by later runs: KITTI 00-08 at the ``cpu``
 preset's 96x320 is ~4 GB). :class:`WindowSampler` draws windows of consecutive frames and applies the
-photometric augmentation of :class:`~model.training.config.DataConfig`.
+photometric and mirror augmentation of :class:`~model.training.config.DataConfig`.
 """
 
 from __future__ import annotations
@@ -127,6 +127,29 @@ def relative_ground_truth(sequence: StereoSequence, indices: np.ndarray) -> np.n
         return None
 
 
+MIRROR_X = np.diag([-1.0, 1.0, 1.0, 1.0])
+
+
+def mirror_window(frames: np.ndarray, K: np.ndarray, T_gt: np.ndarray | None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """A window of stereo frames as the mirror image of its world (``x -> -x``) seen through the same rig.
+
+    Args:
+        frames: ``(n,2,H,W,3)`` uint8, ``[:,0]`` left and ``[:,1]`` right.
+        K: ``(3,3)`` intrinsics, pixels (pixel centres at integers).
+        T_gt: ``(n-1,4,4)`` ground-truth ``T_t_t1`` or ``None``.
+
+    Returns:
+        ``frames'`` (each image flipped horizontally, the flipped right image is the new left one: the
+        mirrored rig's left camera sits where the right one was), ``K'`` (``cx' = W - 1 - cx``) and
+        ``T' = M T M`` with ``M = diag(-1, 1, 1, 1)`` (yaw, roll and x translation change sign).
+    """
+    mirrored = np.ascontiguousarray(frames[:, ::-1, :, ::-1])
+    K_mirrored = np.array(K, dtype=np.float64, copy=True)
+    K_mirrored[0, 2] = frames.shape[3] - 1 - K[0, 2]
+    return mirrored, K_mirrored, None if T_gt is None else MIRROR_X @ T_gt @ MIRROR_X
+
+
 class WindowSampler:
     """Random windows of ``config.window`` consecutive stored frames from a list of frame stores.
 
@@ -157,6 +180,9 @@ class WindowSampler:
             baselines.append(store.calibration.baseline_m)
             if self.has_ground_truth:
                 gts.append(store.T_gt[start:start + cfg.window - 1])
+        if cfg.mirror_prob > 0:
+            for i in np.flatnonzero(self.rng.random(batch_size) < cfg.mirror_prob):
+                images[i], Ks[i], gts[i] = mirror_window(images[i], Ks[i], gts[i] if gts else None)
         x = torch.from_numpy(np.stack(images)).permute(0, 1, 2, 5, 3, 4).float() / 255.0  # (B,n,2,3,H,W)
         x = self.augment(x)
         return Batch(

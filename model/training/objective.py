@@ -15,7 +15,8 @@ For a window of ``n`` frames (``N = n - 1`` pairs) and a batch of ``B`` windows:
   window's forward poses; ``L_pc`` ties them to the pair network's, and (``tape_synthesis``) they also
   synthesise frame t+1 from frame t.
 * Beyond the paper, off unless ``rigid_flow > 0``: the rigid flow of each pair's pose and its first frame's
-  depth is pulled towards the IFG's flow (:func:`model.losses.flow_consistency`).
+  depth is pulled towards the IFG's flow (:func:`model.losses.flow_consistency`); with ``rigid_flow_tape``
+  TAPE's poses get the same term.
 
 ``L_all = L_is + l_pc L_pc + l_sm L_sm + l_lr L_lr + l_reg L_reg`` with ``L_is`` the sum of the synthesis
 terms (each averaged over its scales). Stage ``depth`` keeps only the stereo terms.
@@ -226,6 +227,11 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
             terms["pose_consistency"] = pose_consistency(tape_poses, poses.float(), cfg.pose_consistency_reduction)
             weight = pc_factor * cfg.pose_consistency_weight(net.config.ablation)
             total = total + weight * terms["pose_consistency"]
+            if cfg.rigid_flow > 0.0 and cfg.rigid_flow_tape and out.initial_flow is not None:
+                terms["tape_rigid_flow"] = _rigid_flow_term(left_disps[0], out.initial_flow[:fwd].detach(),
+                                                            tape_poses.flatten(0, 1), K_pairs[:fwd],
+                                                            base_pairs[:fwd], flow_scale_px(net.config))
+                total = total + cfg.rigid_flow * terms["tape_rigid_flow"]
             if cfg.tape_synthesis:
                 T_tape = pose_vector_to_matrix(tape_poses.flatten(0, 1))
                 terms["tape_pose"] = _pose_synthesis([p[:fwd] for p in pyr0], [p[:fwd] for p in pyr1],
