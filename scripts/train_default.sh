@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
-# Recreates the packaged learned model, model/assets/default.ckpt, and the no-TAPE run it is compared with.
+# Recreates the packaged learned model, model/assets/default.ckpt, and the TAPE run it is compared with.
 #
 #   bash scripts/train_default.sh [OUT]        (OUT defaults to runs/default)
 #
 # 1. renders the training drives: kitti-like seeds 1000-1009 (seeds >= 1000 are reserved for training; the
 #    accuracy bench holds out 1-5, the classical VO was tuned on 100-102), 240 frames each at 192x640;
-# 2. trains the cpu preset with TAPE (seed 0), and the same preset without TAPE (the ablation row);
-# 3. exports the TAPE run's last checkpoint, without optimiser state, to model/assets/default.ckpt.
+# 2. trains the cpu preset with TAPE (seed 0), and the same preset without TAPE;
+# 3. exports both runs' last checkpoints without optimiser state: the no-TAPE run, the more accurate one at
+#    this training length (see the README's accuracy section), to model/assets/default.ckpt, and the TAPE
+#    run to OUT/tape.ckpt, for `tgvo bench accuracy --variant OUT/tape.ckpt`.
 #
 # On 2 CPU cores each training run takes about 35-50 minutes (see model/assets/README.md).
 set -euo pipefail
@@ -22,6 +24,7 @@ for s in $SEEDS; do
 done
 tgvo train --config cpu "${DATA[@]}" --out "$OUT/cpu-tape" --seed 0
 tgvo train --config cpu "${DATA[@]}" --out "$OUT/cpu-notape" --no-tape --seed 0
-tgvo export "$OUT/cpu-tape/last.ckpt" --out model/assets/default.ckpt \
-  --info "data=synthetic kitti-like seeds 1000-1009, 240 frames each, rendered at 192x640" \
-  --info "command=bash scripts/train_default.sh"
+INFO=(--info "data=synthetic kitti-like seeds 1000-1009, 240 frames each, rendered at 192x640"
+      --info "command=bash scripts/train_default.sh")
+tgvo export "$OUT/cpu-notape/last.ckpt" --out model/assets/default.ckpt "${INFO[@]}"
+tgvo export "$OUT/cpu-tape/last.ckpt" --out "$OUT/tape.ckpt" "${INFO[@]}"
