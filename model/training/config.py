@@ -141,7 +141,8 @@ class LossConfig(_Config):
             (detached) DepthNet depth predict and the IFG's measured flow (detached), at full resolution.
             Only the pose learns from it. The photometric pose term only pulls a pose towards the truth from
             within about a pixel of image texture; this one pulls from any distance.
-        rigid_flow_tape: apply the rigid-flow term to TAPE's poses too (same weight). Without it TAPE learns
+        rigid_flow_tape: apply the rigid-flow term to TAPE's poses too (same weight; its gradient also reaches
+            TAPE's inputs, DepthNet's disparities and the final flow, as ``L_pc``'s does). Without it TAPE learns
             its poses only from the photometric terms and ``L_pc``, and ``L_pc`` then pulls F2FPE towards a
             weaker estimate (measured: TAPE's own poses 30.9 % t_err against F2FPE's 14.6 %).
     """
