@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -166,6 +167,16 @@ def test_the_sampler_mirrors_windows_with_mirror_prob():
     assert bool((plain.T_gt[..., 0, 2] > 0).all())
     half = WindowSampler([store], DataConfig(window=3, augment_prob=0.0, mirror_prob=0.5), seed=3).sample(64)
     assert 0.25 < float((half.T_gt[:, 0, 0, 2] < 0).float().mean()) < 0.75
+
+
+def test_the_sampler_mirrors_windows_of_sequences_without_ground_truth():
+    """Fine-tuning data (an upload) usually has no poses: mirroring must not need them."""
+    store = FrameStore.from_sequence(ps.sequence(frames=6, width=160, height=64), 64, 160)
+    store = dataclasses.replace(store, T_gt=None)
+    plain = WindowSampler([store], DataConfig(window=3, augment_prob=0.0), seed=3).sample(4)
+    mirrored = WindowSampler([store], DataConfig(window=3, augment_prob=0.0, mirror_prob=1.0), seed=3).sample(4)
+    assert plain.T_gt is None and mirrored.T_gt is None
+    torch.testing.assert_close(mirrored.left, plain.right.flip(-1))
 
 
 def test_synthetic_specs_open_through_make_sequence():

@@ -182,7 +182,9 @@ class WindowSampler:
                 gts.append(store.T_gt[start:start + cfg.window - 1])
         if cfg.mirror_prob > 0:
             for i in np.flatnonzero(self.rng.random(batch_size) < cfg.mirror_prob):
-                images[i], Ks[i], gts[i] = mirror_window(images[i], Ks[i], gts[i] if gts else None)
+                images[i], Ks[i], T_gt = mirror_window(images[i], Ks[i], gts[i] if gts else None)
+                if gts:
+                    gts[i] = T_gt
         x = torch.from_numpy(np.stack(images)).permute(0, 1, 2, 5, 3, 4).float() / 255.0  # (B,n,2,3,H,W)
         x = self.augment(x)
         return Batch(
