@@ -132,15 +132,16 @@ def _flow_synthesis(flows: list[torch.Tensor], img0: list[torch.Tensor], img1: l
     return total / len(flows)
 
 
-def _rigid_flow_term(left_disp: torch.Tensor, measured: torch.Tensor, pose: torch.Tensor, K: torch.Tensor,
+def _rigid_flow_term(first_disp: torch.Tensor, measured: torch.Tensor, pose: torch.Tensor, K: torch.Tensor,
                      baseline_m: torch.Tensor, norm_px: float) -> torch.Tensor:
-    """``LossConfig.rigid_flow``'s term for the directed pairs (forward, then backward if present).
+    """``LossConfig.rigid_flow``'s term for ``R`` directed pairs.
 
-    ``left_disp (b,n,1,H,W)`` scale-0 disparities of the window's frames; ``measured (R,2,H,W)`` each pair's
-    flow ``F_{first->second}``; ``pose (R,6)`` each pair's ``T_first_second``; ``K (R,3,3)``, ``baseline_m (R,)``.
+    ``first_disp (R,1,H,W)`` scale-0 disparity of each pair's first frame (detached here); ``measured
+    (R,2,H,W)`` each pair's flow ``F_{first->second}``; ``pose (R,6)`` each pair's ``T_first_second``;
+    ``K (R,3,3)``, ``baseline_m (R,)``.
     """
-    firsts = torch.cat([left_disp[:, :-1].flatten(0, 1), left_disp[:, 1:].flatten(0, 1)])[: len(pose)].detach()
-    depth = disparity_to_depth(firsts, K[:, 0, 0], baseline_m, firsts.shape[-1])
+    first_disp = first_disp.detach()
+    depth = disparity_to_depth(first_disp, K[:, 0, 0], baseline_m, first_disp.shape[-1])
     rigid, valid = rigid_flow(depth, se3_inverse(pose_vector_to_matrix(pose)), K)
     return flow_consistency(rigid, measured, valid, norm_px)
 
@@ -204,6 +205,8 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
         left_disps = [d[:, :1].float().reshape(b, n, 1, *d.shape[-2:]) for d in disps]
         # the pose synthesis of pair (a, b) renders frame b from frame a with b's depth and T_a_b
         target_disps = [torch.cat([d[:, 1:].flatten(0, 1), d[:, :-1].flatten(0, 1)]) for d in left_disps]
+        first_disp = torch.cat([left_disps[0][:, :-1].flatten(0, 1), left_disps[0][:, 1:].flatten(0, 1)])
+        norm_px = flow_scale_px(net.config)
         terms["pose"] = _pose_synthesis(pyr0, pyr1, target_disps, torch.cat([T_fwd, T_bwd]), K_pairs, base_pairs,
                                         cfg)
         total = total + terms["pose"]
@@ -212,8 +215,8 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
             terms["flow"] = _flow_synthesis(out.flows, flow_targets, flow_sources, cfg)
             total = total + terms["flow"]
         if cfg.rigid_flow > 0.0 and out.initial_flow is not None:
-            terms["rigid_flow"] = _rigid_flow_term(left_disps[0], out.initial_flow.detach(), out.pose[:run].float(),
-                                                   K_pairs[:run], base_pairs[:run], flow_scale_px(net.config))
+            terms["rigid_flow"] = _rigid_flow_term(first_disp[:run], out.initial_flow.detach(), out.pose[:run].float(),
+                                                   K_pairs[:run], base_pairs[:run], norm_px)
             total = total + cfg.rigid_flow * terms["rigid_flow"]
         if out.initial_flow is not None and out.initial_flow.requires_grad:
             terms["initial_flow"] = _flow_synthesis([out.initial_flow], flow_targets, flow_sources, cfg)
@@ -222,15 +225,15 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
         if net.tape is not None:
             flow = out.flows[0] if out.flows is not None else out.initial_flow
             groups = make_df_groups(left_disps[0], flow[:fwd].reshape(b, pairs, 2, h, w).float(),
-                                    net.config.depth.max_disp, flow_scale_px(net.config))
+                                    net.config.depth.max_disp, norm_px)
             tape_poses = net.tape(groups).float()
             terms["pose_consistency"] = pose_consistency(tape_poses, poses.float(), cfg.pose_consistency_reduction)
             weight = pc_factor * cfg.pose_consistency_weight(net.config.ablation)
             total = total + weight * terms["pose_consistency"]
             if cfg.rigid_flow > 0.0 and cfg.rigid_flow_tape and out.initial_flow is not None:
-                terms["tape_rigid_flow"] = _rigid_flow_term(left_disps[0], out.initial_flow[:fwd].detach(),
+                terms["tape_rigid_flow"] = _rigid_flow_term(first_disp[:fwd], out.initial_flow[:fwd].detach(),
                                                             tape_poses.flatten(0, 1), K_pairs[:fwd],
-                                                            base_pairs[:fwd], flow_scale_px(net.config))
+                                                            base_pairs[:fwd], norm_px)
                 total = total + cfg.rigid_flow * terms["tape_rigid_flow"]
             if cfg.tape_synthesis:
                 T_tape = pose_vector_to_matrix(tape_poses.flatten(0, 1))
