@@ -70,7 +70,11 @@ class FinetuneParams(_Strict):
 
     enabled: bool = False
     fraction: float = Field(0.2, gt=0, le=1.0, description="share of frames used, as evenly spread snippets")
-    steps: int = Field(200, ge=1, le=100_000)
+    steps: int = Field(600, ge=1, le=100_000, description="optimiser steps, both stages together")
+    depth_fraction: float = Field(
+        2.0 / 3.0, ge=0.0, lt=1.0,
+        description="share of the steps that adapt DepthNet alone to the rig (stereo losses) before the pose "
+                    "network learns the new scale with DepthNet fixed; 0 trains all parts together")
     time_limit_s: float | None = Field(
         None, gt=0, description="stop fine-tuning after this many seconds (the service's own limit may be lower)")
     save_as: str | None = Field(
@@ -167,8 +171,8 @@ class FinetuneSummary(BaseModel):
     frames_used: int = Field(ge=0, description="frames fine-tuned on")
     snippets: int = Field(ge=0, description="evenly spread runs of consecutive frames those frames form")
     seconds: float = Field(ge=0, description="wall-clock time of fine-tuning, reading the frames included")
-    loss_first: float | None = Field(None, description="mean training loss over the first steps")
-    loss_last: float | None = Field(None, description="mean training loss over the last steps")
+    loss_first: float | None = Field(None, description="mean training loss over the first steps of the pose stage")
+    loss_last: float | None = Field(None, description="mean training loss over the last steps of the pose stage")
 
 
 class JobSummary(BaseModel):

@@ -102,6 +102,7 @@ def test_finetune_adapts_every_part_and_writes_a_loadable_checkpoint(tiny_checkp
     assert info["loss_first"] > 0 and info["loss_last"] > 0 and info["seconds_per_100_steps"] > 0
     assert info["source_checkpoint"] == "tiny.ckpt" and info["source_sha256"] == file_sha256(tiny_checkpoint)
     assert info["translation_error_m_first"] >= 0  # the plane has ground truth: logged, not trained on
+    assert info["loss_overrides"] == {"rigid_flow": 0.0}  # recorded; the saved config is the source's
 
     source, tuned = read_checkpoint(tiny_checkpoint), read_checkpoint(path)
     assert tuned["config"] == source["config"] and tuned["step"] == 7 + 3
@@ -113,6 +114,49 @@ def test_finetune_adapts_every_part_and_writes_a_loadable_checkpoint(tiny_checkp
         assert keys and any(not torch.equal(source["state_dict"][k], tuned["state_dict"][k]) for k in keys), part
     result = LearnedEstimator(path, device="cpu").estimate(plane)
     assert len(result.trajectory) == 12 and result.info["checkpoint"] == str(path)
+
+
+def test_depth_stage_first_then_the_pose_stage_with_depthnet_fixed(tiny_checkpoint, plane, tmp_path):
+    """2 DepthNet steps then 2 pose steps (A) against the same 2 DepthNet steps then 1 pose step (B): DepthNet
+    ends identical (it learns in stage 1 only, BatchNorm statistics included), the pose network does not."""
+    a, info_a = finetune(tiny_checkpoint, plane, FinetuneOptions(0.5, 4, depth_fraction=0.5), out_dir=tmp_path / "a",
+                         device="cpu", seed=2)
+    b, info_b = finetune(tiny_checkpoint, plane, FinetuneOptions(0.5, 3, depth_fraction=2 / 3),
+                         out_dir=tmp_path / "b", device="cpu", seed=2)
+    assert (info_a["depth_steps"], info_a["depth_steps_done"], info_a["steps_done"]) == (2, 2, 4)
+    assert (info_b["depth_steps"], info_b["steps_done"]) == (2, 3)
+    assert info_a["depth_loss_first"] > 0 and info_a["loss_first"] > info_a["depth_loss_last"]  # stereo < full
+    source, sa, sb = (read_checkpoint(p)["state_dict"] for p in (tiny_checkpoint, a, b))
+    depth_keys = [k for k in sa if k.startswith("depth_net.")]
+    assert any(not torch.equal(sa[k], source[k]) for k in depth_keys if sa[k].is_floating_point())
+    for key in depth_keys:
+        torch.testing.assert_close(sa[key], sb[key], rtol=0, atol=0, msg=key)
+    pose_keys = [k for k in sa if k.startswith("pose_net.") and sa[k].is_floating_point()]
+    assert any(not torch.equal(sa[k], sb[k]) for k in pose_keys)
+    # without the DepthNet stage every part learns from the first step on, DepthNet included
+    c, info_c = finetune(tiny_checkpoint, plane, FinetuneOptions(0.5, 2, depth_fraction=0.0), out_dir=tmp_path / "c",
+                         device="cpu", seed=2)
+    assert info_c["depth_steps_done"] == 0 and info_c["depth_loss_first"] is None
+    one, _ = finetune(tiny_checkpoint, plane, FinetuneOptions(0.5, 1, depth_fraction=0.0), out_dir=tmp_path / "d",
+                      device="cpu", seed=2)
+    sc, s1 = read_checkpoint(c)["state_dict"], read_checkpoint(one)["state_dict"]
+    assert any(not torch.equal(sc[k], s1[k]) for k in depth_keys if sc[k].is_floating_point())
+
+
+def test_option_defaults_agree_across_the_api_the_cli_and_the_model():
+    import typer
+
+    from model.training import finetune as ft
+
+    app = typer.main.get_command(build_app())
+    for command in (app.commands["finetune"], app.commands["bench"].commands["finetune"]):
+        defaults = {p.name: p.default for p in command.params}
+        assert defaults["fraction"] == ft.DEFAULT_FRACTION, command.name
+        assert defaults["depth_fraction"] == pytest.approx(ft.DEFAULT_DEPTH_FRACTION, abs=1e-12), command.name
+        assert defaults["steps"] == ft.DEFAULT_STEPS == FinetuneOptions().steps, command.name
+    api = FinetuneParams()
+    assert (api.fraction, api.steps) == (ft.DEFAULT_FRACTION, FinetuneOptions().steps)
+    assert api.depth_fraction == pytest.approx(ft.DEFAULT_DEPTH_FRACTION, abs=1e-12)
 
 
 def test_finetune_is_seeded(tiny_checkpoint, plane, tmp_path):
@@ -152,6 +196,11 @@ def test_bad_inputs_are_input_errors(tiny_checkpoint, plane, tmp_path):
     with pytest.raises(InputError, match="steps"):
         finetune(tiny_checkpoint, plane, FinetuneParams(enabled=True).model_copy(update={"steps": 0}),
                  out_dir=tmp_path, device="cpu")
+    for bad in (1.0, -0.1, float("nan")):
+        with pytest.raises(InputError, match=r"depth_fraction must be in \[0, 1\)"):
+            finetune(tiny_checkpoint, plane, FinetuneOptions(depth_fraction=bad), out_dir=tmp_path, device="cpu")
+    with pytest.raises(ValueError, match="depth_fraction"):
+        FinetuneParams(enabled=True, depth_fraction=1.0)
     pose_only = write_tiny_checkpoint(tmp_path / "pose-only.ckpt", parts=("pose",))
     with pytest.raises(CheckpointMismatchError, match="fine-tuning needs every part.*missing keys: depth_net"):
         finetune(pose_only, plane, FinetuneOptions(), out_dir=tmp_path, device="cpu")

@@ -11,18 +11,43 @@ factor". :func:`finetune` does that on any :class:`~model.sequence.StereoSequenc
 * **geometry**: every store carries the sequence's own calibration scaled to the network input -- the new
   rig's intrinsics and stereo baseline. The stereo losses then fix metric depth for that rig, and the pose
   synthesis with that depth fixes the scale of the pose networks' translations.
-* **objective**: the full stage of :func:`~model.training.objective.framework_losses` (stereo, pose, flow,
-  TAPE and pose-consistency terms; the checkpoint's own :class:`~model.training.config.LossConfig`), all parts
-  trainable (DepthNet, pose network, TAPE when the checkpoint has one). ``l_pc`` is at full weight from the
-  first step: both estimators are trained already, so the warm-up of a cold start is not needed.
-* **learning rate**: Adam (the checkpoint's betas and weight decay, fresh moments) at the checkpoint's base
-  rate ``optim.lr`` for the first half of the steps and half of it for the second half. The base rate is
-  what each training stage starts from; fine-tuning is a short warm restart of the last stage, and halving
-  it at mid-run lets the second half settle instead of ending at the rate that moved the weights most.
+* **stages**: first ``depth_fraction`` of the steps (default 2/3) train DepthNet alone with the stereo losses
+  (the ``depth`` stage of :func:`~model.training.objective.framework_losses`), so its metric depth is that of
+  the new rig; then the rest train the pose network (and TAPE when the checkpoint has one) on the full
+  objective (stereo, pose, flow, TAPE and pose-consistency terms; the checkpoint's own
+  :class:`~model.training.config.LossConfig` but for :data:`FINETUNE_LOSS_OVERRIDES`) with DepthNet frozen
+  (eval mode, no gradients). The pose syntheses then teach the pose network translations at the scale the
+  adapted depth fixes. ``l_pc`` is at full weight from the first pose step (both estimators are trained
+  already). ``depth_fraction = 0`` trains all parts together from the first step instead.
+* **no rigid-flow term**: the term beyond the paper (``LossConfig.rigid_flow``) is off while fine-tuning.
+  It ties the translation to the IFG's flow, and DIS, the ``cpu`` preset's IFG, reads large flows short on
+  the malaga-like rig (0.88 of the true flow above 10 px at 96x320, 0.95 on kitti-like drives: the near
+  road and cars, the pixels that fix the translation).
+
+* **learning rate**: Adam (the checkpoint's betas and weight decay, fresh moments); each stage starts at the
+  checkpoint's base rate ``optim.lr`` and halves at its middle (:class:`StagedSchedule` with 2 periods). The
+  base rate is what each training stage starts from; fine-tuning is a short warm restart, and halving it at
+  mid-stage lets the second half settle instead of ending at the rate that moved the weights most.
+* **weight averaging**: each stage keeps an exponential moving average of the weights it trains
+  (:class:`~model.training.weight_average.WeightAverage`, decay :data:`WEIGHT_AVERAGE_DECAY`) and ends by
+  loading it: DepthNet enters the pose stage with its averaged weights, and the checkpoint holds the pose
+  network's. On 120 frames the iterates wander: in an ad-hoc run (DepthNet alone, 400 steps, the rate halved
+  every 100) the last iterate's depth at 10-20 m read 0.94-1.02 of the truth from one 50-step check to the
+  next, the average 0.97-1.00.
 * **bounds**: ``should_cancel`` is checked before every step (and every frame while reading), raising
   :class:`~model.errors.CancelledError` through :func:`model.estimator.check_cancel`; ``time_limit_s`` (from
   the start of the call, reading included) ends training early, which the returned info says
   (``stopped_by = "time_limit"``).
+
+Measured with ``tgvo bench finetune --seeds 1 --frames 600 --size 384x512`` (the kitti-like default model on
+a malaga-like drive; scale error before +5.3 %). The kitti-trained DepthNet reads that rig's depth at about
+half the truth (0.45-0.53 at 0-20 m). All parts together with the rigid-flow term for 200 steps, the
+earlier recipe: scale error -19.3 %, DepthNet then at 0.88-0.97 of the true depth, so the pose terms had
+pulled the pose network towards the depth's scale while it adapted. The two stages with the term: -4.8 %
+(300 + 200 steps) and -14.5 % (400 + 200) as DepthNet's last iterate wandered; with weight averaging
+-9.1 % with DepthNet at 0.96-0.99, the pose about 6 % shorter than the depth; without the term -2.0 %
+(t_err 25.0 -> 13.1 %). The term on the rotation only (translation detached) gave -1.7 % and 14.2 %, no
+better, so it is simply off.
 
 The result, ``out_dir/finetuned.ckpt``, has the source's architecture config, so
 :class:`model.inference.LearnedEstimator` and :func:`model.checkpoint.load_framework` read it like any
@@ -42,6 +67,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch import nn
 
 from model.checkpoint import (CheckpointMismatchError, checkpoint_config, load_state_strict, read_checkpoint,
                               save_checkpoint)
@@ -54,6 +80,7 @@ from model.training.data import FrameStore, WindowSampler, relative_ground_truth
 from model.training.objective import pose_errors
 from model.training.schedule import StagedSchedule
 from model.training.trainer import optimisation_step, resolve_device, seed_everything
+from model.training.weight_average import WeightAverage
 
 FINETUNED_NAME = "finetuned.ckpt"
 """File name of the adapted checkpoint in ``out_dir``."""
@@ -62,8 +89,23 @@ DEFAULT_FRACTION = 0.2
 DEFAULT_SNIPPET_FRAMES = 10
 """Frames per snippet (before the fraction's remainder is shared out): 8 windows of 3 frames each."""
 
+DEFAULT_STEPS = 600
+"""400 DepthNet steps and 200 pose steps at the default ``depth_fraction`` (about 15 min on 2 CPU cores at the
+``cpu`` preset's input size)."""
+
+DEFAULT_DEPTH_FRACTION = 2.0 / 3.0
+"""Share of the steps that adapt DepthNet alone (stereo losses) before the pose stage (module docstring)."""
+
 LR_HALVINGS = 2
-"""The fine-tuning rate halves once, at mid-run (``StagedSchedule`` with 2 periods)."""
+"""Each fine-tuning stage's rate halves once, at its middle (``StagedSchedule`` with 2 periods)."""
+
+FINETUNE_LOSS_OVERRIDES = {"rigid_flow": 0.0}
+"""Changes to the checkpoint's :class:`~model.training.config.LossConfig` while fine-tuning (module docstring);
+the saved checkpoint keeps the source's config, and ``info["loss_overrides"]`` records these."""
+
+WEIGHT_AVERAGE_DECAY = 0.98
+"""Each stage ends with the exponential moving average of its weights (about the last 50 steps), not the last
+iterate (see the module docstring)."""
 
 LOSS_SPAN = 10
 """``loss_first`` / ``loss_last`` average the total loss over this many first / last steps (fewer if short)."""
@@ -81,19 +123,24 @@ class FinetuneOptions:
         fraction: share of each sequence's frames used, in (0, 1].
         steps: optimiser steps, >= 1.
         time_limit_s: stop training once this many seconds have passed since the call began (None: no limit).
+        depth_fraction: share of the steps in the DepthNet-only stage, in [0, 1) (the pose stage always gets
+            at least one step when ``steps > 1``).
     """
 
     fraction: float = DEFAULT_FRACTION
-    steps: int = 200
+    steps: int = DEFAULT_STEPS
     time_limit_s: float | None = None
+    depth_fraction: float = DEFAULT_DEPTH_FRACTION
 
 
 def check_options(options: Any) -> FinetuneOptions:
-    """Validate a duck-typed ``options`` (``fraction``, ``steps``, ``time_limit_s``); InputError names the bad one."""
+    """Validate a duck-typed ``options`` (``fraction``, ``steps``, ``time_limit_s``, optional ``depth_fraction``);
+    InputError names the bad one."""
     try:
         fraction = float(options.fraction)
         steps = options.steps
         limit = getattr(options, "time_limit_s", None)
+        depth_fraction = float(getattr(options, "depth_fraction", DEFAULT_DEPTH_FRACTION))  # absent: default
     except (AttributeError, TypeError, ValueError) as exc:
         raise InputError(f"fine-tuning options need fraction, steps and time_limit_s ({exc})",
                          code="bad_option") from None
@@ -104,7 +151,10 @@ def check_options(options: Any) -> FinetuneOptions:
     if limit is not None and not (isinstance(limit, (int, float)) and not isinstance(limit, bool) and limit > 0):
         raise InputError(f"fine-tuning time_limit_s must be a number of seconds > 0 or None, got {limit!r}",
                          code="bad_option")
-    return FinetuneOptions(fraction, int(steps), None if limit is None else float(limit))
+    if not (math.isfinite(depth_fraction) and 0.0 <= depth_fraction < 1.0):
+        raise InputError(f"fine-tuning depth_fraction must be in [0, 1), got {options.depth_fraction!r}",
+                         code="bad_option")
+    return FinetuneOptions(fraction, int(steps), None if limit is None else float(limit), depth_fraction)
 
 
 def select_snippets(n_frames: int, fraction: float = DEFAULT_FRACTION, snippet_frames: int = DEFAULT_SNIPPET_FRAMES,
@@ -246,8 +296,10 @@ def finetune(checkpoint: str | Path, sequences: StereoSequence | Sequence[Stereo
         ``(path of finetuned.ckpt, info)``; ``info`` has ``steps``, ``steps_done``, ``stopped_by`` (``steps``
         or ``time_limit``), ``frames_used``, ``snippets`` (per snippet: sequence name, positions
         ``[start, stop)``, source frame indices ``[first, last]``), ``seconds`` (the whole call),
-        ``read_seconds``, ``seconds_per_100_steps`` (training steps only; None without steps), ``loss_first`` /
-        ``loss_last`` (mean total loss over the first / last :data:`LOSS_SPAN` steps), ``lr``,
+        ``read_seconds``, ``seconds_per_100_steps`` (training steps only; None without steps), ``depth_steps``
+        (planned for the DepthNet stage) and ``depth_steps_done``, ``loss_first`` / ``loss_last`` (mean total
+        loss over the first / last :data:`LOSS_SPAN` steps of the pose stage; None without pose steps),
+        ``depth_loss_first`` / ``depth_loss_last`` (the same for the DepthNet stage's stereo loss), ``lr``,
         ``source_checkpoint`` (file name), ``source_sha256``, ``sequences`` (names), ``device``, ``seed`` and,
         when the data has ground truth, ``translation_error_m_first`` / ``_last`` (pose network, per pair).
 
@@ -264,6 +316,7 @@ def finetune(checkpoint: str | Path, sequences: StereoSequence | Sequence[Stereo
     net, config, payload = _load_all_parts(checkpoint)
     source_sha256 = file_sha256(checkpoint)
     window = config.data.window
+    train_config = config.model_copy(update={"loss": config.loss.model_copy(update=FINETUNE_LOSS_OVERRIDES)})
     seed_everything(seed)
     torch_device = resolve_device(device)
     height, width = config.model.height, config.model.width
@@ -286,14 +339,15 @@ def finetune(checkpoint: str | Path, sequences: StereoSequence | Sequence[Stereo
     params = [p for p in net.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=config.optim.lr, betas=config.optim.betas,
                                  weight_decay=config.optim.weight_decay)
-    schedule = StagedSchedule(total_steps=opts.steps, depth_steps=0, lr=config.optim.lr, halvings=LR_HALVINGS)
+    schedule = StagedSchedule.from_fraction(opts.steps, opts.depth_fraction, config.optim.lr, LR_HALVINGS)
     use_amp = config.amp and torch_device.type == "cuda"
-    losses: list[float] = []
+    losses: dict[str, list[float]] = {"depth": [], "full": []}
     t_errors: list[float] = []
     stopped_by = "steps"
     if progress is not None:
         progress(0, opts.steps)
     train_started = time.monotonic()
+    average = WeightAverage(net.depth_net if schedule.depth_steps else net, WEIGHT_AVERAGE_DECAY)
     for step in range(opts.steps):
         check_cancel(should_cancel)
         if opts.time_limit_s is not None and time.monotonic() - started >= opts.time_limit_s:
@@ -301,17 +355,32 @@ def finetune(checkpoint: str | Path, sequences: StereoSequence | Sequence[Stereo
             break
         for group in optimizer.param_groups:
             group["lr"] = schedule.learning_rate(step)
+        stage = schedule.stage(step)
+        if step == schedule.depth_steps and step > 0:  # the pose stage: DepthNet keeps its averaged weights
+            average.apply()
+            net.depth_net.requires_grad_(False)
+            net.depth_net.eval()
+            average = WeightAverage(nn.ModuleList([m for m in (net.pose_net, net.tape) if m is not None]),
+                                    WEIGHT_AVERAGE_DECAY)
         batch = sampler.sample(config.data.batch_size).to(torch_device)
-        out = optimisation_step(net, batch, config, "full", 1.0, optimizer, params, use_amp)
-        losses.append(out.terms["total"])
+        out = optimisation_step(net, batch, train_config, stage, 1.0, optimizer, params, use_amp)
+        average.update()
+        losses[stage].append(out.terms["total"])
         if out.poses is not None and batch.T_gt is not None:
             t_errors.append(pose_errors(out.poses.cpu(), batch.T_gt.cpu())["translation_error_m"])
         if progress is not None:
             progress(step + 1, opts.steps)
+    average.apply()
+    net.depth_net.requires_grad_(True)
     train_seconds = time.monotonic() - train_started
-    steps_done = len(losses)
-    span = max(1, min(LOSS_SPAN, steps_done // 2))
+    steps_done = len(losses["depth"]) + len(losses["full"])
 
+    def first_last(values: list[float]) -> tuple[float | None, float | None]:
+        span = max(1, min(LOSS_SPAN, len(values) // 2))
+        return _mean(values[:span]), _mean(values[-span:])
+
+    loss_first, loss_last = first_last(losses["full"])
+    depth_loss_first, depth_loss_last = first_last(losses["depth"])
     info: dict[str, Any] = {
         "steps": opts.steps,
         "steps_done": steps_done,
@@ -322,10 +391,15 @@ def finetune(checkpoint: str | Path, sequences: StereoSequence | Sequence[Stereo
         "snippets": snippet_rows,
         "read_seconds": read_seconds,
         "seconds_per_100_steps": 100.0 * train_seconds / steps_done if steps_done else None,
-        "loss_first": _mean(losses[:span]),
-        "loss_last": _mean(losses[-span:]),
+        "depth_steps": schedule.depth_steps,
+        "depth_steps_done": len(losses["depth"]),
+        "loss_first": loss_first,
+        "loss_last": loss_last,
+        "depth_loss_first": depth_loss_first,
+        "depth_loss_last": depth_loss_last,
         "lr": config.optim.lr,
-        "lr_schedule": f"{config.optim.lr:g} for steps 0..{math.ceil(opts.steps / LR_HALVINGS) - 1}, then halved",
+        "loss_overrides": dict(FINETUNE_LOSS_OVERRIDES),
+        "lr_schedule": f"each stage at {config.optim.lr:g}, halved at its middle",
         "source_checkpoint": checkpoint.name,
         "source_sha256": source_sha256,
         "sequences": [s.name for s in seqs],
@@ -333,8 +407,7 @@ def finetune(checkpoint: str | Path, sequences: StereoSequence | Sequence[Stereo
         "seed": seed,
     }
     if t_errors:
-        info["translation_error_m_first"] = _mean(t_errors[:span])
-        info["translation_error_m_last"] = _mean(t_errors[-span:])
+        info["translation_error_m_first"], info["translation_error_m_last"] = first_last(t_errors)
     check_cancel(should_cancel)
     out_path = Path(out_dir) / FINETUNED_NAME
     info["seconds"] = time.monotonic() - started

@@ -95,7 +95,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         checkpoint: str = typer.Option("default", "--checkpoint", help="a checkpoint file or 'default'"),
         data: list[str] = typer.Option(..., "--data", help="sequence to adapt to (repeat for several)"),
         fraction: float = typer.Option(0.2, "--fraction", help="share of each sequence's frames used, in (0, 1]"),
-        steps: int = typer.Option(200, "--steps", help="fine-tuning steps"),
+        steps: int = typer.Option(600, "--steps", help="fine-tuning steps, both stages together"),
+        depth_fraction: float = typer.Option(2.0 / 3.0, "--depth-fraction",
+                                             help="share of the steps that adapt DepthNet alone, in [0, 1)"),
         time_limit: Optional[float] = typer.Option(None, "--time-limit", help="stop after this many seconds"),
         out: Path = typer.Option(Path("tgvo-finetune"), "--out", help="output folder (gets finetuned.ckpt)"),
         device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
@@ -111,7 +113,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         if device not in ("auto", "cpu", "cuda") and not device.startswith("cuda:"):
             raise _fail(InputError(f"--device must be auto, cpu or cuda, got {device!r}"))
         try:
-            options = check_options(FinetuneOptions(fraction, steps, time_limit))
+            options = check_options(FinetuneOptions(fraction, steps, time_limit, depth_fraction))
             checkpoint_path = default_checkpoint_resolver(checkpoint)
             sequences = open_training_sequences(data, work_dir=out / "extract")
         except (InputError, ValueError) as exc:
@@ -133,7 +135,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         seeds: str = typer.Option("1,2", "--seeds", help="comma-separated seeds of the malaga-like sequences"),
         frames: int = typer.Option(400, "--frames", min=2, help="stereo pairs per sequence"),
         size: str = typer.Option("192x640", "--size", help="HxW the sequences are rendered at"),
-        steps: int = typer.Option(200, "--steps", help="fine-tuning steps per sequence"),
+        steps: int = typer.Option(600, "--steps", help="fine-tuning steps per sequence, both stages together"),
+        depth_fraction: float = typer.Option(2.0 / 3.0, "--depth-fraction",
+                                             help="share of the steps that adapt DepthNet alone, in [0, 1)"),
         fraction: float = typer.Option(0.2, "--fraction", help="share of each sequence fine-tuned on"),
         stops: str = typer.Option("auto", "--stops", help="stops of the synthetic drives: auto | none"),
         device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
@@ -156,7 +160,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             seed_list = [int(v) for v in seeds.split(",") if v.strip()]
             if not seed_list:
                 raise InputError("--seeds needs at least one seed")
-            options = check_options(FinetuneOptions(fraction, steps))
+            options = check_options(FinetuneOptions(fraction, steps, None, depth_fraction))
             render_size = parse_image_size(size)
             checkpoint_path = default_checkpoint_resolver(checkpoint)
             sequences = [cached_synthetic_sequence(cache_dir, BENCH_PRESET, s, frames, render_size, stops=stops,
@@ -189,7 +193,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         report: dict[str, Any] = {
             "benchmark": "finetune",
             "options": {"checkpoint": checkpoint, "checkpoint_file": checkpoint_path.name, "seeds": seed_list,
-                        "frames": frames, "size": list(render_size), "steps": steps, "fraction": fraction,
+                        "frames": frames, "size": list(render_size), "steps": steps,
+                        "depth_fraction": depth_fraction, "fraction": fraction,
                         "stops": stops, "device": device, "seed": seed, "preset": BENCH_PRESET},
             "rig": {"width": calib.width, "height": calib.height, "fx": calib.fx, "fy": calib.fy,
                     "baseline_m": calib.baseline_m},
