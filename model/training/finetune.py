@@ -23,7 +23,6 @@ factor". :func:`finetune` does that on any :class:`~model.sequence.StereoSequenc
   It ties the translation to the IFG's flow, and DIS, the ``cpu`` preset's IFG, reads large flows short on
   the malaga-like rig (0.88 of the true flow above 10 px at 96x320, 0.95 on kitti-like drives: the near
   road and cars, the pixels that fix the translation).
-
 * **learning rate**: Adam (the checkpoint's betas and weight decay, fresh moments); each stage starts at the
   checkpoint's base rate ``optim.lr`` and halves at its middle (:class:`StagedSchedule` with 2 periods). The
   base rate is what each training stage starts from; fine-tuning is a short warm restart, and halving it at
