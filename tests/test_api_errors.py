@@ -127,9 +127,11 @@ def test_hostile_or_broken_inputs_fail_the_job_with_a_reason(client, thread_work
     slipped = wait_job(client, jobs["slip.zip"])
     assert slipped["status"] == "failed"
     assert slipped["error"]["code"].startswith("archive_") and "../evil.txt" in slipped["error"]["message"]
-    data_dir = service_settings.resolved_data_dir
-    assert not list(data_dir.parent.rglob("evil.txt")), "nothing was written outside the extraction folder"
     truncated = wait_job(client, jobs["cut.mcap"])
+    # os.walk, not rglob: other tests' run folders may be removed by the worker while this walks them
+    data_dir = service_settings.resolved_data_dir
+    escaped = [folder for folder, _, files in os.walk(data_dir.parent) if "evil.txt" in files]
+    assert not escaped, f"nothing was written outside the extraction folder: {escaped}"
     assert truncated["status"] in ("failed", "succeeded")
     if truncated["status"] == "failed":
         assert truncated["error"]["code"] != "internal_error" and "truncated" in truncated["error"]["message"]
