@@ -124,6 +124,29 @@ def test_flow_consistency_pulls_the_pose_from_far_away():
     assert float(term.detach()) > 0.1 and vector.grad[0, 5] < 0  # more tz lowers it
 
 
+def test_rigid_flow_max_px_leaves_long_flows_out_of_the_term():
+    """A measured flow read 0.88x short above 3 px (DIS on the malaga-like rig, above 10 px): with
+    ``max_px = 3`` only the unbiased short flows count, so the true pose scores ~0 and a shortened one more."""
+    from model.geometry_torch import matrix_to_pose_vector
+    from model.training.objective import _rigid_flow_term
+
+    T_1_0 = torch.from_numpy(se3_inverse(T_0_1)).float()[None]
+    true_flow, _ = rigid_flow(_depth(D0), T_1_0, K)
+    long = true_flow.norm(dim=1, keepdim=True) > 3.0
+    assert 0.2 < float(long.float().mean()) < 0.9  # both kinds of pixels are there
+    measured = torch.where(long, 0.88 * true_flow, true_flow)
+    baseline_m = torch.tensor([0.5])
+    disp = K[0, 0, 0] * baseline_m / (_depth(D0) * CALIB.width)
+    true_pose = matrix_to_pose_vector(torch.from_numpy(T_0_1).float()[None])
+    short_pose = true_pose * torch.tensor([1.0, 1.0, 1.0, 0.9, 0.9, 0.9])
+
+    def term(pose, max_px):
+        return float(_rigid_flow_term(disp, measured, pose, K, baseline_m, 6.4, max_px))
+
+    assert term(true_pose, 3.0) < 1e-3 < term(short_pose, 3.0)
+    assert term(true_pose, None) > 10 * term(true_pose, 3.0)  # all pixels: the long ones' shortfall counts
+
+
 def test_smoothness_regularisation_and_pose_consistency_terms():
     image = _t(I0)
     flat = torch.full((1, 1, CALIB.height, CALIB.width), 0.1)

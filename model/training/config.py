@@ -145,6 +145,12 @@ class LossConfig(_Config):
             TAPE's inputs, DepthNet's disparities and the final flow, as ``L_pc``'s does). Without it TAPE learns
             its poses only from the photometric terms and ``L_pc``, and ``L_pc`` then pulls F2FPE towards a
             weaker estimate (measured: TAPE's own poses 30.9 % t_err against F2FPE's 14.6 %).
+        rigid_flow_max_px: leave pixels whose rigid flow is longer than this many pixels (at the network input)
+            out of the rigid-flow terms (None: keep all). DIS, the ``cpu`` preset's IFG, reads flows below about
+            10 px at 0.99 of their length and longer ones short (0.88-0.95 for 10-30 px at 96x320). Measured
+            while fine-tuning (``tgvo bench finetune --seeds 1,2 --frames 600 --size 384x512``) with the term on
+            and 8 px: scale error -1.9 / -9.5 %, t_err 13.2 / 10.8 %, against -2.0 / -10.7 % and 13.1 / 11.2 % with
+            the term off; not a default anywhere.
     """
 
     alpha: float = 0.85
@@ -159,6 +165,7 @@ class LossConfig(_Config):
     automask: bool = False
     rigid_flow: float = Field(0.0, ge=0.0)
     rigid_flow_tape: bool = False
+    rigid_flow_max_px: float | None = Field(None, gt=0.0)
 
     def pose_consistency_weight(self, ablation: str) -> float:
         if self.pose_consistency is not None:

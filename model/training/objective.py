@@ -133,16 +133,18 @@ def _flow_synthesis(flows: list[torch.Tensor], img0: list[torch.Tensor], img1: l
 
 
 def _rigid_flow_term(first_disp: torch.Tensor, measured: torch.Tensor, pose: torch.Tensor, K: torch.Tensor,
-                     baseline_m: torch.Tensor, norm_px: float) -> torch.Tensor:
+                     baseline_m: torch.Tensor, norm_px: float, max_px: float | None) -> torch.Tensor:
     """``LossConfig.rigid_flow``'s term for ``R`` directed pairs.
 
     ``first_disp (R,1,H,W)`` scale-0 disparity of each pair's first frame (detached here); ``measured
     (R,2,H,W)`` each pair's flow ``F_{first->second}``; ``pose (R,6)`` each pair's ``T_first_second``;
-    ``K (R,3,3)``, ``baseline_m (R,)``.
+    ``K (R,3,3)``, ``baseline_m (R,)``; ``max_px``: pixels whose rigid flow is longer are left out (None: none).
     """
     first_disp = first_disp.detach()
     depth = disparity_to_depth(first_disp, K[:, 0, 0], baseline_m, first_disp.shape[-1])
     rigid, valid = rigid_flow(depth, se3_inverse(pose_vector_to_matrix(pose)), K)
+    if max_px is not None:
+        valid = valid * (rigid.detach().norm(dim=1, keepdim=True) <= max_px).to(valid.dtype)
     return flow_consistency(rigid, measured, valid, norm_px)
 
 
@@ -216,7 +218,7 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
             total = total + terms["flow"]
         if cfg.rigid_flow > 0.0 and out.initial_flow is not None:
             terms["rigid_flow"] = _rigid_flow_term(first_disp[:run], out.initial_flow.detach(), out.pose[:run].float(),
-                                                   K_pairs[:run], base_pairs[:run], norm_px)
+                                                   K_pairs[:run], base_pairs[:run], norm_px, cfg.rigid_flow_max_px)
             total = total + cfg.rigid_flow * terms["rigid_flow"]
         if out.initial_flow is not None and out.initial_flow.requires_grad:
             terms["initial_flow"] = _flow_synthesis([out.initial_flow], flow_targets, flow_sources, cfg)
@@ -233,7 +235,7 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
             if cfg.rigid_flow > 0.0 and cfg.rigid_flow_tape and out.initial_flow is not None:
                 terms["tape_rigid_flow"] = _rigid_flow_term(first_disp[:fwd], out.initial_flow[:fwd].detach(),
                                                             tape_poses.flatten(0, 1), K_pairs[:fwd],
-                                                            base_pairs[:fwd], norm_px)
+                                                            base_pairs[:fwd], norm_px, cfg.rigid_flow_max_px)
                 total = total + cfg.rigid_flow * terms["tape_rigid_flow"]
             if cfg.tape_synthesis:
                 T_tape = pose_vector_to_matrix(tape_poses.flatten(0, 1))

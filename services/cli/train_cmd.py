@@ -40,6 +40,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         pose_consistency: Optional[float] = typer.Option(None, "--l-pc", help="weight of the pose consistency"),
         rigid_flow: Optional[float] = typer.Option(None, "--l-rigid", min=0.0,
                                                    help="weight of the rigid-flow term (beyond the paper)"),
+        rigid_flow_max_px: Optional[float] = typer.Option(None, "--rigid-max-px",
+                                                          help="leave rigid flows longer than this many pixels "
+                                                               "out of the rigid-flow term"),
         device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
         cache: Optional[Path] = typer.Option(None, "--cache", help="memory-map resized frames here (large data)"),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
@@ -58,10 +61,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             if model_update:
                 cfg = cfg.model_copy(update={"model": type(cfg.model).model_validate(
                     {**cfg.model.model_dump(), **model_update})})
-            loss_update = {k: v for k, v in {"pose_consistency": pose_consistency, "rigid_flow": rigid_flow}.items()
-                           if v is not None}
+            loss_update = {k: v for k, v in {"pose_consistency": pose_consistency, "rigid_flow": rigid_flow,
+                                             "rigid_flow_max_px": rigid_flow_max_px}.items() if v is not None}
             if loss_update:
-                cfg = cfg.model_copy(update={"loss": cfg.loss.model_copy(update=loss_update)})
+                cfg = cfg.model_copy(update={"loss": type(cfg.loss).model_validate(
+                    {**cfg.loss.model_dump(), **loss_update})})
             if seed is not None:
                 cfg = cfg.model_copy(update={"seed": seed})
             sequences = open_training_sequences(data, sequence_id, work_dir=out / "extract")
