@@ -46,7 +46,11 @@ pulled the pose network towards the depth's scale while it adapted. The two stag
 (300 + 200 steps) and -14.5 % (400 + 200) as DepthNet's last iterate wandered; with weight averaging
 -9.1 % with DepthNet at 0.96-0.99, the pose about 6 % shorter than the depth; without the term -2.0 %
 (t_err 25.0 -> 13.1 %). The term on the rotation only (translation detached) gave -1.7 % and 14.2 %, no
-better, so it is simply off.
+better, so it is simply off. On seed 2 (before +8.2 %, t_err 27.3 %) the recipe gives -10.7 % and 11.2 %:
+DepthNet reads 0.98-1.00 of the true depth, but the pose network's steps above 0.7 m/frame are 0.89-0.90 of
+the truth on the fine-tuning frames themselves (0.97 below), and neither the rigid-flow term restricted to
+short flows (``LossConfig.rigid_flow_max_px`` = 8: -9.5 %) nor one translation factor fitted afterwards by the
+pose-synthesis loss (1.02) removes that.
 
 The result, ``out_dir/finetuned.ckpt``, has the source's architecture config, so
 :class:`model.inference.LearnedEstimator` and :func:`model.checkpoint.load_framework` read it like any
