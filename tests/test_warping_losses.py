@@ -147,6 +147,28 @@ def test_rigid_flow_max_px_leaves_long_flows_out_of_the_term():
     assert term(true_pose, None) > 10 * term(true_pose, 3.0)  # all pixels: the long ones' shortfall counts
 
 
+def test_in_view_pose_synthesis_does_not_favour_short_translations():
+    """Frame 0 from frame 1 with frame 0's true depth (a backward pair of a forward drive): the pixels whose
+    point leaves frame 1 are sampled from its border. Averaged in, they pull the translation short at the true
+    pose; ``pose_in_view_only`` leaves them out."""
+    from model.training.objective import _pose_synthesis
+
+    T_1_0 = torch.from_numpy(se3_inverse(T_0_1)).float()[None]
+
+    def gradient_at_the_true_scale(in_view_only: bool) -> float:
+        cfg = LossConfig(pose_in_view_only=in_view_only)
+        scale = torch.tensor(1.0, requires_grad=True)
+        T = torch.cat([torch.cat([T_1_0[:, :3, :3], T_1_0[:, :3, 3:] * scale], 2), T_1_0[:, 3:]], 1)
+        loss = _pose_synthesis([_t(I1)], [_t(I0)], [K[0, 0, 0] * 0.5 / (_depth(D0) * CALIB.width)], T, K,
+                               torch.tensor([0.5]), cfg)
+        (grad,) = torch.autograd.grad(loss, scale)
+        return float(grad)
+
+    all_pixels, in_view = gradient_at_the_true_scale(False), gradient_at_the_true_scale(True)
+    assert all_pixels > 0.0  # lowering the scale lowers the loss: short translations favoured
+    assert abs(in_view) < 0.5 * all_pixels
+
+
 def test_smoothness_regularisation_and_pose_consistency_terms():
     image = _t(I0)
     flat = torch.full((1, 1, CALIB.height, CALIB.width), 0.1)

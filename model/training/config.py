@@ -151,6 +151,11 @@ class LossConfig(_Config):
             while fine-tuning (``tgvo bench finetune --seeds 1,2 --frames 600 --size 384x512``) with the term on
             and 8 px: scale error -1.9 / -9.5 %, t_err 13.2 / 10.8 %, against -2.0 / -10.7 % and 13.1 / 11.2 % with
             the term off; not a default anywhere.
+        pose_in_view_only: the pose syntheses (F2FPE's and TAPE's) average their error only over target pixels
+            whose point lands in front of the source camera and inside its image (the mask itself carries no
+            gradient). Otherwise the pixels that leave the image are sampled from its border, and their error
+            favours short translations: with the true poses and the kitti-like default's depth, the backward
+            pairs' gradient at the true scale points to a 2.4 % shorter translation, 0.9 % with the mask.
     """
 
     alpha: float = 0.85
@@ -166,6 +171,7 @@ class LossConfig(_Config):
     rigid_flow: float = Field(0.0, ge=0.0)
     rigid_flow_tape: bool = False
     rigid_flow_max_px: float | None = Field(None, gt=0.0)
+    pose_in_view_only: bool = False
 
     def pose_consistency_weight(self, ablation: str) -> float:
         if self.pose_consistency is not None:

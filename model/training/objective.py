@@ -77,14 +77,17 @@ class ObjectiveOutput:
 
 
 def synthesis_error(synthesised: torch.Tensor, target: torch.Tensor, unwarped: torch.Tensor | None,
-                     cfg: LossConfig) -> torch.Tensor:
-    """Mean photometric error of a synthesis; with ``automask``, pixels the unwarped source explains better
-    than the synthesis are left out (monodepth2's auto-mask)."""
+                    cfg: LossConfig, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """Mean photometric error of a synthesis over ``valid (P,1,H,W)`` pixels (all when None); with
+    ``automask``, pixels the unwarped source explains better than the synthesis are left out too (monodepth2's
+    auto-mask)."""
     error = photometric_error(synthesised, target, cfg.alpha)
+    mask = None if valid is None else valid.detach().to(error.dtype)
     if cfg.automask and unwarped is not None:
         identity = photometric_error(unwarped, target, cfg.alpha)
-        return masked_mean(error, (error < identity).to(error.dtype))
-    return error.mean()
+        better = (error < identity).to(error.dtype)
+        mask = better if mask is None else mask * better
+    return masked_mean(error, mask)
 
 
 def image_pyramid(images: torch.Tensor, num_scales: int) -> list[torch.Tensor]:
@@ -117,8 +120,8 @@ def _pose_synthesis(sources: list[torch.Tensor], targets: list[torch.Tensor], ta
     for s, (source, target, disp) in enumerate(zip(sources, targets, target_disps)):
         K_s = scale_intrinsics(K, 0.5**s)
         depth = disparity_to_depth(disp, K_s[:, 0, 0], baseline_m, disp.shape[-1])
-        synthesised, _ = warp_by_pose(source, depth, T_source_target, K_s)
-        total = total + synthesis_error(synthesised, target, source, cfg)
+        synthesised, valid = warp_by_pose(source, depth, T_source_target, K_s)
+        total = total + synthesis_error(synthesised, target, source, cfg, valid if cfg.pose_in_view_only else None)
     return total / len(target_disps)
 
 

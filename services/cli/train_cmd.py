@@ -43,6 +43,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         rigid_flow_max_px: Optional[float] = typer.Option(None, "--rigid-max-px",
                                                           help="leave rigid flows longer than this many pixels "
                                                                "out of the rigid-flow term"),
+        pose_in_view_only: Optional[bool] = typer.Option(None, "--pose-in-view-only/--pose-all-pixels",
+                                                         help="pose syntheses over in-view pixels only"),
         device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
         cache: Optional[Path] = typer.Option(None, "--cache", help="memory-map resized frames here (large data)"),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
@@ -62,7 +64,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 cfg = cfg.model_copy(update={"model": type(cfg.model).model_validate(
                     {**cfg.model.model_dump(), **model_update})})
             loss_update = {k: v for k, v in {"pose_consistency": pose_consistency, "rigid_flow": rigid_flow,
-                                             "rigid_flow_max_px": rigid_flow_max_px}.items() if v is not None}
+                                             "rigid_flow_max_px": rigid_flow_max_px,
+                                             "pose_in_view_only": pose_in_view_only}.items() if v is not None}
             if loss_update:
                 cfg = cfg.model_copy(update={"loss": type(cfg.loss).model_validate(
                     {**cfg.loss.model_dump(), **loss_update})})
