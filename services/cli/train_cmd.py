@@ -21,6 +21,15 @@ import typer
 USAGE_ERROR = 2
 
 
+def _with_options(cfg, section: str, **options):
+    """``cfg`` with the given options (those not None) set in its ``section`` config, validated (ValueError)."""
+    update = {k: v for k, v in options.items() if v is not None}
+    if not update:
+        return cfg
+    part = getattr(cfg, section)
+    return cfg.model_copy(update={section: type(part).model_validate({**part.model_dump(), **update})})
+
+
 def register(app: typer.Typer, bench: typer.Typer) -> None:
     """Add ``tgvo train``, ``tgvo export`` and ``tgvo bench model``."""
 
@@ -59,16 +68,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         try:
             cfg = preset(config)
-            model_update = {k: v for k, v in {"ablation": ablation, "tape": tape}.items() if v is not None}
-            if model_update:
-                cfg = cfg.model_copy(update={"model": type(cfg.model).model_validate(
-                    {**cfg.model.model_dump(), **model_update})})
-            loss_update = {k: v for k, v in {"pose_consistency": pose_consistency, "rigid_flow": rigid_flow,
-                                             "rigid_flow_max_px": rigid_flow_max_px,
-                                             "pose_in_view_only": pose_in_view_only}.items() if v is not None}
-            if loss_update:
-                cfg = cfg.model_copy(update={"loss": type(cfg.loss).model_validate(
-                    {**cfg.loss.model_dump(), **loss_update})})
+            cfg = _with_options(cfg, "model", ablation=ablation, tape=tape)
+            cfg = _with_options(cfg, "loss", pose_consistency=pose_consistency, rigid_flow=rigid_flow,
+                                rigid_flow_max_px=rigid_flow_max_px, pose_in_view_only=pose_in_view_only)
             if seed is not None:
                 cfg = cfg.model_copy(update={"seed": seed})
             sequences = open_training_sequences(data, sequence_id, work_dir=out / "extract")
