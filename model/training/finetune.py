@@ -50,7 +50,10 @@ better, so it is simply off. On seed 2 (before +8.2 %, t_err 27.3 %) the recipe 
 DepthNet reads 0.98-1.00 of the true depth, but the pose network's steps above 0.7 m/frame are 0.89-0.90 of
 the truth on the fine-tuning frames themselves (0.97 below), and neither the rigid-flow term restricted to
 short flows (``LossConfig.rigid_flow_max_px`` = 8: -9.5 %) nor one translation factor fitted afterwards by the
-pose-synthesis loss (1.02) removes that.
+pose-synthesis loss (1.02) removes that. A longer pose stage (400 + 500 steps) gives -7.8 % on seed 2 but
+-3.3 % on seed 1 (-2.0 % with 200), so the default stays at 200 pose steps; the IFG and the FFG read flows of
+10-20 px at 96x320 at 0.86-0.87 of their length on that rig and flows above 20 px at about half
+(``scripts/flow_length_bias.py``).
 
 The result, ``out_dir/finetuned.ckpt``, has the source's architecture config, so
 :class:`model.inference.LearnedEstimator` and :func:`model.checkpoint.load_framework` read it like any
