@@ -71,16 +71,17 @@ def main() -> None:
     steps_m = np.linalg.norm(np.diff(scenario.ground_truth.T_world_cam[:, :3, 3], axis=0), axis=1)
     pairs = [i for i in range(0, args.frames - 1, 3) if steps_m[i] > args.min_step][:args.pairs]
 
+    def full_size(rgb: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(rgb).permute(2, 0, 1)[None].float() / 255.0
+
     def as_tensor(rgb: np.ndarray) -> torch.Tensor:
-        return torch.from_numpy(resize_rgb(rgb, width, height)).permute(2, 0, 1)[None].float() / 255.0
+        return full_size(resize_rgb(rgb, width, height))
 
     def as_image(flow: torch.Tensor) -> np.ndarray:
         return flow[0].permute(1, 2, 0).numpy()
 
-    def native_dis(left0: np.ndarray, left1: np.ndarray) -> np.ndarray:
-        dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-        flow = dis.calc(cv2.cvtColor(left0, cv2.COLOR_RGB2GRAY), cv2.cvtColor(left1, cv2.COLOR_RGB2GRAY), None)
-        return shrink_flow(flow, width, height, cv2.INTER_AREA)
+    def native_dis(left0: np.ndarray, left1: np.ndarray, ifg=DISFlow("medium")) -> np.ndarray:
+        return shrink_flow(as_image(ifg(full_size(left0), full_size(left1))), width, height, cv2.INTER_AREA)
 
     estimators = {f"DIS medium x{k}": (lambda a, b, ifg=DISFlow("medium", k): as_image(ifg(as_tensor(a), as_tensor(b))))
                   for k in (2, 3, 4)}
