@@ -123,6 +123,10 @@ class JobParams(_Strict):
     mcap: McapParams = Field(default_factory=McapParams)
     calibration: CalibrationOverride | None = None
     finetune: FinetuneParams = Field(default_factory=FinetuneParams)
+    refine: bool | None = Field(
+        None, description="learned estimator: refine each step's length by direct photometric alignment with "
+                          "DepthNet's depth (needs a DepthNet that knows this rig's metric scale); default: on when "
+                          "the job fine-tunes, off otherwise")
     outputs: OutputParams = Field(default_factory=OutputParams)
     alignment: AlignmentMode = Field("none", description="alignment used by the evaluation when ground truth exists")
     disagreement_threshold: float = Field(
@@ -136,6 +140,8 @@ class JobParams(_Strict):
             raise ValueError(f"end_s ({self.end_s}) must be greater than start_s ({self.start_s})")
         if self.finetune.enabled and self.estimator == "classical":
             raise ValueError("finetune needs the learned estimator (estimator 'learned' or 'both')")
+        if self.refine and self.estimator == "classical":
+            raise ValueError("refine applies to the learned estimator (estimator 'learned' or 'both')")
         return self
 
 

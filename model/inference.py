@@ -10,6 +10,12 @@ held at the identity (``hold_stationary``, on by default), which the paper names
 KITTI 07; when it judges that the camera only rotated (a stopping car pitching on its suspension), the
 step keeps the network's rotation and its translation is zeroed.
 
+With ``refine`` (beyond the paper, off by default) each network step's length is refined by direct photometric
+alignment of the pair with DepthNet's depth of its second frame (:mod:`model.pose_refinement`, ``length``
+mode: the network's rotation and direction of travel are kept). The step length then follows DepthNet's
+metric depth, which is right on the rig the model was trained or fine-tuned on and wrong on another: the
+service turns it on by default only for jobs that fine-tune first.
+
 Loaded networks are cached per process, keyed by (checkpoint path, its mtime, device, parts), so a worker
 reuses a model across jobs and picks up a replaced checkpoint file.
 """
@@ -29,9 +35,10 @@ import torch
 from model.checkpoint import load_framework
 from model.errors import InputError
 from model.estimator import CancelFn, EstimateResult, ProgressFn, check_cancel
-from model.geometry import pose_vector_to_matrix, rotation_angle
+from model.geometry import pose_vector_to_matrix, project_to_rotation, rotation_angle
 from model.networks.depth_net import disparity_to_depth
 from model.networks.framework import VOFramework
+from model.pose_refinement import RefinementConfig, refine_relative_poses, rgb_to_gray
 from model.sequence import StereoSequence
 from model.stationary import CameraMotion, StationaryDetector, hold_step
 from model.training.config import TrainConfig
@@ -84,12 +91,16 @@ class LearnedEstimator:
         hold_stationary: hold the pose when :class:`model.stationary.StationaryDetector` says the camera
             stands still, and the position when it says the camera only rotated.
         depth_sink: see :data:`DepthSink`.
+        refine: refine each network pose by direct photometric alignment with DepthNet's depth of the pair's
+            second frame (:mod:`model.pose_refinement`; beyond the paper, builds DepthNet).
+        refinement: the refinement's settings.
     """
 
     name = "learned"
 
     def __init__(self, checkpoint_path: str | Path, device: str = "auto", batch_size: int = 8,
-                 with_depth: bool = False, hold_stationary: bool = True, depth_sink: DepthSink | None = None) -> None:
+                 with_depth: bool = False, hold_stationary: bool = True, depth_sink: DepthSink | None = None,
+                 refine: bool = False, refinement: RefinementConfig = RefinementConfig()) -> None:
         if batch_size < 1:
             raise ValueError("batch_size must be >= 1")
         self.checkpoint_path = Path(checkpoint_path)
@@ -98,9 +109,11 @@ class LearnedEstimator:
         self.with_depth = with_depth
         self.hold_stationary = hold_stationary
         self.depth_sink = depth_sink
+        self.refine = refine
+        self.refinement = refinement
 
     def _model(self) -> tuple[VOFramework, TrainConfig]:
-        parts = ("pose", "depth") if self.with_depth else ("pose",)
+        parts = ("pose", "depth") if self.with_depth or self.refine else ("pose",)
         return load_cached(self.checkpoint_path, self.device, parts)
 
     def estimate(self, sequence: StereoSequence, progress: ProgressFn | None = None,
@@ -124,16 +137,21 @@ class LearnedEstimator:
         prev: torch.Tensor | None = None
         started = time.perf_counter()
         network_s = 0.0
+        refined = 0
 
         def flush() -> None:
-            nonlocal network_s
+            nonlocal network_s, refined
             if pending:
                 t0 = time.perf_counter()
                 poses = self._predict(net, pending, K)
                 dt = time.perf_counter() - t0
                 network_s += dt
-                for (_, _, motion), vector in zip(pending, poses):
-                    T = hold_step(pose_vector_to_matrix(vector), motion)
+                steps_T = [pose_vector_to_matrix(vector) for vector in poses]
+                if self.refine:
+                    steps_T, accepted = self._refine(net, pending, steps_T, K, calib)
+                    refined += int(accepted.sum())
+                for (_, _, motion), vector, T_net in zip(pending, poses, steps_T):
+                    T = hold_step(T_net, motion)
                     steps.append(T)
                     frame = frames[len(steps)]
                     frame.update(stationary=motion is CameraMotion.STATIONARY, motion=motion.value, time_ms=1000.0 * dt / len(pending),
@@ -173,6 +191,7 @@ class LearnedEstimator:
             "preset": config.preset, "ablation": config.model.ablation, "ifg": config.model.ifg.kind,
             "input_size": [h, w], "batch_size": self.batch_size, "pairs": len(steps),
             "hold_stationary": self.hold_stationary,
+            "refine": self.refine, "refined_pairs": refined if self.refine else None,
             "stationary_frames": int(sum(f["stationary"] for f in frames)),
             "rotation_only_frames": int(sum(f.get("motion") == CameraMotion.ROTATING.value for f in frames)),
             "network_pairs_per_s": len(steps) / network_s if network_s > 0 else None,
@@ -189,6 +208,31 @@ class LearnedEstimator:
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.device.type == "cuda"):
             out = net.pose_net(img0, img1, K.expand(len(pairs), 3, 3), need_flow=False)
         return out.pose.float().cpu().numpy().astype(np.float64)
+
+    @torch.no_grad()
+    def _refine(self, net: VOFramework, pairs: list[tuple[torch.Tensor, torch.Tensor, CameraMotion]],
+                steps: list[np.ndarray], K: torch.Tensor, calib) -> tuple[list[np.ndarray], np.ndarray]:
+        """The queued pairs' ``T_t_t1`` refined by :func:`model.pose_refinement.refine_relative_poses` with
+        DepthNet's depth of each second frame; returns the poses and which pairs the refinement changed."""
+        img0 = torch.stack([p[0] for p in pairs]).to(self.device)
+        img1 = torch.stack([p[1] for p in pairs]).to(self.device)
+        disp = net.depth_net(img1)[0][:, :1].float()
+        n = len(pairs)
+        depth = disparity_to_depth(disp, torch.full((n,), calib.fx, device=self.device),
+                                   torch.full((n,), calib.baseline_m, device=self.device), calib.width)
+        T0 = torch.from_numpy(np.stack(steps)).float().to(self.device)
+        result = refine_relative_poses(rgb_to_gray(img0), rgb_to_gray(img1), depth, K.expand(n, 3, 3), T0,
+                                       self.refinement)
+        accepted = result.accepted.cpu().numpy()
+        out = []
+        for T_net, T_refined, ok in zip(steps, result.T_source_target.double().cpu().numpy(), accepted):
+            T = T_net.copy()  # fp64: the network's rotation is kept to the last digit in ``length`` mode
+            if ok:
+                T[:3, 3] = T_refined[:3, 3]
+                if self.refinement.mode == "se3":
+                    T[:3, :3] = project_to_rotation(T_refined[:3, :3])
+            out.append(T)
+        return out, accepted
 
     @torch.no_grad()
     def _depths(self, net: VOFramework, queue: list[tuple[int, torch.Tensor]], calib, frames: list[dict],

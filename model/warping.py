@@ -66,6 +66,16 @@ def warp_by_disparity(source: torch.Tensor, shift_px: torch.Tensor) -> tuple[tor
     return warp_by_flow_masked(source, flow)
 
 
+def scale_intrinsics(K: torch.Tensor, factor: float) -> torch.Tensor:
+    """``K (P,3,3)`` of an image resized by ``factor`` (pixel centres at integers, as in ``scaled_to``)."""
+    if factor == 1.0:
+        return K
+    K = K.clone()
+    K[:, :2, :2] *= factor
+    K[:, :2, 2] = (K[:, :2, 2] + 0.5) * factor - 0.5
+    return K
+
+
 def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Pixels with depth ``depth (B,1,H,W)`` metres -> camera points ``(B,3,H*W)`` metres, ``K (B,3,3)``."""
     depth = depth.float()

@@ -7,6 +7,8 @@ the synthetic world's random stops (``stops="auto"``). The seeds are held out: t
 Estimators, each scored with the KITTI metric without alignment (stereo gives metric scale):
 
 * ``F2FPE``: the learned default checkpoint's pose path (the paper's inference), with stationary hold;
+* ``F2FPE+refine`` (with ``refine``): the same with each step's length refined by direct photometric alignment
+  against DepthNet's depth (:mod:`model.pose_refinement`, beyond the paper);
 * ``TAPE``: the same checkpoint's TAPE over windows (:mod:`model.tape_estimator`), training-only in the paper;
 * every extra checkpoint given as a variant (the ablation rows: the Baseline, F2FPE trained without TAPE...),
   labelled from its own config by :func:`variant_label`;
@@ -96,7 +98,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, float
 
 def run_accuracy_bench(checkpoint: Path, variants: Sequence[Path], sequences: Sequence[BenchSequence],
                        cache_dir: Path, run: RunFn, *, classical: bool = True,
-                       tape: bool = True, workers: int = 1, device: str = "cpu",
+                       tape: bool = True, refine: bool = False, workers: int = 1, device: str = "cpu",
                        show_progress: bool = True, on_result: ResultSink | None = None) -> dict[str, Any]:
     """Score every estimator on every sequence; returns the bench's JSON document (see the module doc).
 
@@ -106,7 +108,7 @@ def run_accuracy_bench(checkpoint: Path, variants: Sequence[Path], sequences: Se
         sequences: the drives to render (cached) and score.
         cache_dir: where rendered drives are kept.
         run: runs an estimator on a sequence (progress bars are the caller's business).
-        classical, tape: include those estimators.
+        classical, tape, refine: include those estimators.
         workers: render processes.
         device: for the learned estimators.
         on_result: called with every scored result.
@@ -120,6 +122,9 @@ def run_accuracy_bench(checkpoint: Path, variants: Sequence[Path], sequences: Se
     default_label = variant_label(default_config)
     estimators: list[tuple[str, str | None, Callable[[], Estimator]]] = [
         ("F2FPE", checkpoint.name, lambda: LearnedEstimator(checkpoint, device=device))]
+    if refine:
+        estimators.append(("F2FPE+refine", checkpoint.name,
+                           lambda: LearnedEstimator(checkpoint, device=device, refine=True)))
     if tape and default_config.model.tape:
         estimators.append(("TAPE", checkpoint.name, lambda: TapeEstimator(checkpoint, device=device)))
     ablation_rows = {default_label: ("F2FPE", checkpoint.name)}  # ablation label -> (row estimator, file)

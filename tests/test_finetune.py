@@ -250,6 +250,10 @@ def test_bench_finetune_writes_every_key(tiny_checkpoint, tmp_path):
     assert row["finetune"]["steps_done"] == 2 and row["snippets"] == [[2, 6]]
     assert row["before"]["scale_error"] == pytest.approx(report["scale_error_before"])
     assert row["after"]["path_length_m"] > 0 and row["after"]["gt_path_length_m"] > 0
+    assert row["after"] == row["after_refined"] and row["after_refined"]["refine"]  # --refine is the default
+    assert not row["after_network_only"]["refine"] and row["before_refined"]["refine"]
+    for stage in ("before_refined", "after_network_only", "after_refined"):
+        assert report[f"scale_error_{stage}"] == pytest.approx(row[stage]["scale_error"])
     assert report["seconds_per_100_steps"] > 0
     assert len(list((tmp_path / "cache").iterdir())) == 1  # rendered once, into the cache
 
@@ -373,7 +377,9 @@ def test_finetune_in_the_pipeline_runs_before_inference_and_is_an_artifact(tiny_
     assert order == ["opening", "finetuning", "classical", "learned", "evaluating", "writing"]
     config = json.loads((tmp_path / "out" / "model_config.json").read_text())
     assert config["learned"]["checkpoint"] == "finetuned.ckpt"
+    assert config["learned"]["refine"] is True  # after fine-tuning, DepthNet knows the rig: refinement is on
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert (report["finetune"]["source_checkpoint"], report["finetune"]["checkpoint"]) == ("tiny.ckpt",
                                                                                            "finetuned.ckpt")
+    assert report["estimators"]["learned"]["info"]["refine"] is True
     assert np.isfinite(summary.path_lengths_m["learned"])

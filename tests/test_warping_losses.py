@@ -10,9 +10,9 @@ from model.geometry import se3_inverse
 from model.losses import (disparity_regularisation, edge_aware_smoothness, flow_consistency, left_right_consistency,
                           masked_mean, photometric_error, pose_consistency, ssim)
 from model.training.config import LossConfig
-from model.training.objective import image_pyramid, scale_intrinsics, stereo_terms
-from model.warping import (backproject, project, resize_flow, rigid_flow, warp_by_disparity, warp_by_flow,
-                           warp_by_flow_masked, warp_by_pose)
+from model.training.objective import image_pyramid, stereo_terms
+from model.warping import (backproject, project, resize_flow, rigid_flow, scale_intrinsics, warp_by_disparity,
+                           warp_by_flow, warp_by_flow_masked, warp_by_pose)
 from tests import plane_scene as ps
 
 CALIB = ps.calibration(160, 96)

@@ -55,6 +55,12 @@ pose-synthesis loss (1.02) removes that. A longer pose stage (400 + 500 steps) g
 10-20 px at 96x320 at 0.86-0.87 of their length on that rig and flows above 20 px at about half
 (``scripts/flow_length_bias.py``).
 
+The service's fine-tuning job then infers with step-length refinement by default
+(:mod:`model.pose_refinement`, which uses the adapted DepthNet's metric depth): with it the same bench gives
+-2.6 / -1.7 % scale error and 12.7 / 8.7 % t_err on seeds 1 / 2 (F2FPE alone -1.0 / -10.8 % and 14.1 / 11.4 %;
+the recipe's code is the one measured above, and this run's seed-1 F2FPE-alone figures differ from the earlier
+session's -2.0 % / 13.1 % by about a percent: reruns on one machine repeat, across sessions they need not).
+
 The result, ``out_dir/finetuned.ckpt``, has the source's architecture config, so
 :class:`model.inference.LearnedEstimator` and :func:`model.checkpoint.load_framework` read it like any
 checkpoint; its ``info["finetune"]`` block records the source checkpoint (file name and SHA-256), the

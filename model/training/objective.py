@@ -36,7 +36,7 @@ from model.networks.depth_net import disparity_to_depth
 from model.networks.framework import VOFramework, flow_scale_px
 from model.networks.tape import make_df_groups
 from model.training.config import LossConfig
-from model.warping import resize_flow, rigid_flow, warp_by_disparity, warp_by_flow, warp_by_pose
+from model.warping import resize_flow, rigid_flow, scale_intrinsics, warp_by_disparity, warp_by_flow, warp_by_pose
 
 
 @dataclass
@@ -96,16 +96,6 @@ def image_pyramid(images: torch.Tensor, num_scales: int) -> list[torch.Tensor]:
     for _ in range(1, num_scales):
         pyramid.append(F.avg_pool2d(pyramid[-1], 2))
     return pyramid
-
-
-def scale_intrinsics(K: torch.Tensor, factor: float) -> torch.Tensor:
-    """``K (P,3,3)`` of an image resized by ``factor`` (pixel centres at integers, as in ``scaled_to``)."""
-    if factor == 1.0:
-        return K
-    K = K.clone()
-    K[:, :2, :2] *= factor
-    K[:, :2, 2] = (K[:, :2, 2] + 0.5) * factor - 0.5
-    return K
 
 
 def _pose_synthesis(sources: list[torch.Tensor], targets: list[torch.Tensor], target_disps: list[torch.Tensor],

@@ -53,14 +53,16 @@ def _step_bar(desc: str, enabled: bool):
     return bar, progress
 
 
-def _evaluate_learned(checkpoint: Path, sequence, device: str, desc: str, show_progress: bool) -> dict[str, Any]:
-    """Run the learned estimator on the whole ``sequence``; KITTI metric without alignment and scale error."""
+def _evaluate_learned(checkpoint: Path, sequence, device: str, desc: str, show_progress: bool,
+                      refine: bool = False) -> dict[str, Any]:
+    """Run the learned estimator (with step-length refinement when ``refine``) on the whole ``sequence``; KITTI
+    metric without alignment and scale error."""
     from tqdm import tqdm
 
     from model.evaluation import evaluate
     from model.inference import LearnedEstimator
 
-    estimator = LearnedEstimator(checkpoint, device=device)
+    estimator = LearnedEstimator(checkpoint, device=device, refine=refine)
     with tqdm(total=sequence.length, desc=desc, unit="pair", disable=not show_progress, dynamic_ncols=True) as bar:
         result = estimator.estimate(sequence, progress=lambda done, total: bar.update(max(done - bar.n, 0)))
     report = evaluate(sequence.ground_truth, result.trajectory, alignment="none", name=desc)
@@ -75,6 +77,8 @@ def _evaluate_learned(checkpoint: Path, sequence, device: str, desc: str, show_p
         "n_segments": report.n_segments,
         "reason": report.reason,
         "network_pairs_per_s": result.info.get("network_pairs_per_s"),
+        "refine": refine,
+        "elapsed_s": result.info.get("elapsed_s"),
     }
 
 
@@ -145,9 +149,17 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         cache_dir: Path = typer.Option(DEFAULT_CACHE, "--cache-dir", help="rendered sequences are kept here"),
         work_dir: Optional[Path] = typer.Option(None, "--work-dir",
                                                 help="fine-tuned checkpoints go here (default: next to --json)"),
+        refine: bool = typer.Option(True, "--refine/--no-refine",
+                                    help="'after' runs the adapted model with step-length refinement, as a "
+                                         "fine-tuning job does by default (both are reported either way)"),
         progress: bool = typer.Option(True, "--progress/--no-progress", help="show progress bars"),
     ) -> None:
-        """Scale error, t_err and r_err on malaga-like sequences before and after fine-tuning."""
+        """Scale error, t_err and r_err on malaga-like sequences before and after fine-tuning.
+
+        Stages: ``before`` (the source model, F2FPE alone, as a job without fine-tuning runs it),
+        ``before_refined`` (the source model with refinement: its DepthNet does not know the new rig's scale),
+        ``after_network_only`` and ``after_refined`` (the adapted model); ``after`` is one of the last two.
+        """
         import torch
 
         from model.atomic import atomic_write_text
@@ -172,14 +184,20 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         try:
             for s, sequence in zip(seed_list, sequences):
                 before = _evaluate_learned(checkpoint_path, sequence, device, f"seed {s} before", progress)
+                before_refined = _evaluate_learned(checkpoint_path, sequence, device, f"seed {s} before, refined",
+                                                   progress, refine=True)
                 bar, step_progress = _step_bar(f"seed {s} fine-tuning", progress)
                 try:
                     tuned, info = finetune(checkpoint_path, sequence, options, out_dir=work / f"seed{s}",
                                            device=device, progress=step_progress, seed=seed)
                 finally:
                     bar.close()
-                after = _evaluate_learned(tuned, sequence, device, f"seed {s} after", progress)
-                rows.append({"seed": s, "frames": sequence.length, "before": before, "after": after,
+                after_network_only = _evaluate_learned(tuned, sequence, device, f"seed {s} after", progress)
+                after_refined = _evaluate_learned(tuned, sequence, device, f"seed {s} after, refined", progress,
+                                                  refine=True)
+                rows.append({"seed": s, "frames": sequence.length, "before": before, "before_refined": before_refined,
+                             "after": after_refined if refine else after_network_only,
+                             "after_network_only": after_network_only, "after_refined": after_refined,
                              "finetuned_checkpoint": str(tuned),
                              "finetune": {k: v for k, v in info.items() if k != "snippets"},
                              "snippets": [r["positions"] for r in info["snippets"]]})
@@ -194,7 +212,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             "benchmark": "finetune",
             "options": {"checkpoint": checkpoint, "checkpoint_file": checkpoint_path.name, "seeds": seed_list,
                         "frames": frames, "size": list(render_size), "steps": steps,
-                        "depth_fraction": depth_fraction, "fraction": fraction,
+                        "depth_fraction": depth_fraction, "fraction": fraction, "refine": refine,
                         "stops": stops, "device": device, "seed": seed, "preset": BENCH_PRESET},
             "rig": {"width": calib.width, "height": calib.height, "fx": calib.fx, "fy": calib.fy,
                     "baseline_m": calib.baseline_m},
@@ -206,6 +224,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             "t_err_after": mean("after", "t_err_pct"),
             "r_err_before": mean("before", "r_err_deg_per_100m"),
             "r_err_after": mean("after", "r_err_deg_per_100m"),
+            **{f"{key}_{stage}": mean(stage, metric, absolute=key.startswith("abs"))
+               for stage in ("before_refined", "after_network_only", "after_refined")
+               for key, metric in (("scale_error", "scale_error"), ("abs_scale_error", "scale_error"),
+                                   ("t_err", "t_err_pct"), ("r_err", "r_err_deg_per_100m"))},
             "seconds_per_100_steps": _mean_of([r["finetune"] for r in rows], "seconds_per_100_steps"),
             "per_sequence": rows,
             "machine": {"cpu_count": os.cpu_count(), "torch_threads": torch.get_num_threads(),
@@ -221,7 +243,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         typer.echo(f"fine-tuning on {fraction:.0%} of {len(rows)} {BENCH_PRESET} sequence(s), {steps} steps: "
                    f"{fmt(report['seconds_per_100_steps'], '.1f')} s per 100 steps")
-        for stage in ("before", "after"):
-            typer.echo(f"  {stage:>6}: scale error {fmt(report[f'scale_error_{stage}'], '+.3f')}, "
+        for stage in ("before", "before_refined", "after_network_only", "after_refined", "after"):
+            typer.echo(f"  {stage:>18}: scale error {fmt(report[f'scale_error_{stage}'], '+.3f')}, "
                        f"t_err {fmt(report[f't_err_{stage}'], '.2f')} %, "
                        f"r_err {fmt(report[f'r_err_{stage}'], '.2f')} deg/100m (no alignment)")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, Optional
 
 import typer
 
@@ -129,6 +129,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         out: Path = typer.Option(None, "--out", "-o", help="output folder (default: tgvo-runs/<sequence name>)"),
         device: str = typer.Option(None, "--device", help="auto | cpu | cuda (learned estimator; default: auto)"),
         depth: bool = typer.Option(False, "--depth", help="also write per-frame depth maps (learned)"),
+        refine: Optional[bool] = typer.Option(None, "--refine/--no-refine",
+                                              help="learned: photometric step-length refinement (default: on "
+                                                   "when fine-tuning)"),
         params: str = typer.Option(None, "--params", help="job parameters: a JSON file or a JSON string"),
         stride: int = typer.Option(None, "--stride", help="use every n-th stereo pair"),
         max_frames: int = typer.Option(None, "--max-frames", help="stop after this many stereo pairs"),
@@ -153,6 +156,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             job_params = load_params(params, {
                 "estimator": estimator, "checkpoint": checkpoint, "device": device, "stride": stride,
                 "max_frames": max_frames, "alignment": align, "outputs.depth": True if depth else None,
+                "refine": refine,
             })
             from services.worker.pipeline import run_pipeline
 

@@ -244,9 +244,11 @@ def _run_estimator(name: str, sequence: StereoSequence, params: JobParams, check
         from model.checkpoint import load_checkpoint_config
         from model.inference import LearnedEstimator
 
+        refine = params.refine if params.refine is not None else params.finetune.enabled
         estimator = LearnedEstimator(checkpoint, device=params.device, with_depth=depth_sink is not None,
-                                     depth_sink=depth_sink)
-        config = {"checkpoint": Path(checkpoint).name, "config": _jsonable(load_checkpoint_config(checkpoint))}
+                                     depth_sink=depth_sink, refine=refine)
+        config = {"checkpoint": Path(checkpoint).name, "config": _jsonable(load_checkpoint_config(checkpoint)),
+                  "refine": refine}
     progress(name, 0, sequence.length)
     result = estimator.estimate(sequence, progress=lambda done, total: progress(name, done, total),
                                 should_cancel=should_cancel)
