@@ -275,6 +275,33 @@ def test_rigid_flow_tape_adds_the_term_for_tapes_poses():
     assert not torch.allclose(grads[True][tape_head], grads[False][tape_head])
 
 
+def test_tape_detach_inputs_keeps_tapes_terms_out_of_the_depth_net_and_the_ffg():
+    cfg = tiny_model_config(tape=True)
+    b, n, h, w = 1, 3, cfg.height, cfg.width
+    batch = Batch(torch.rand(b, n, 3, h, w), torch.rand(b, n, 3, h, w), _K(b, h, w), torch.full((b,), 0.5))
+    torch.manual_seed(0)
+    net = VOFramework(cfg).train()
+
+    def gradients(loss_cfg):
+        net.zero_grad(set_to_none=True)
+        framework_losses(net, batch, loss_cfg, "full").total.backward()
+        return {name: p.grad.clone() for name, p in net.named_parameters() if p.grad is not None}
+
+    loss_cfg = preset("cpu").loss
+    detached = gradients(loss_cfg.model_copy(update={"tape_detach_inputs": True}))
+    joint = gradients(loss_cfg)
+    tape = net.tape
+    net.tape = None  # the same weights without TAPE's terms
+    without_tape = gradients(loss_cfg)
+    net.tape = tape
+    shared = [name for name in without_tape if name.startswith(("depth_net.", "pose_net.ffg."))]
+    assert shared
+    for name in shared:
+        torch.testing.assert_close(detached[name], without_tape[name])
+    assert any(not torch.allclose(joint[name], without_tape[name]) for name in shared)
+    assert any(name.startswith("tape.") for name in detached)  # TAPE itself still learns
+
+
 def test_depth_stage_trains_only_the_depth_net():
     cfg = tiny_model_config()
     net = VOFramework(cfg).train()

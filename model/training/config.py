@@ -156,6 +156,10 @@ class LossConfig(_Config):
             gradient). Otherwise the pixels that leave the image are sampled from its border, and their error
             favours short translations: with the true poses and the kitti-like default's depth, the backward
             pairs' gradient at the true scale points to a 2.4 % shorter translation, 0.9 % with the mask.
+        tape_detach_inputs: TAPE's DF-Groups (DepthNet's disparities and the final flow) and the depth of its
+            pose synthesis carry no gradient, so TAPE's terms (``L_pc``, its synthesis, its rigid-flow term)
+            train TAPE and, through ``L_pc``, F2FPE's pose (its encoder and pose estimator), but never DepthNet
+            or the FFG (beyond the paper, which trains everything jointly).
     """
 
     alpha: float = 0.85
@@ -172,6 +176,7 @@ class LossConfig(_Config):
     rigid_flow_tape: bool = False
     rigid_flow_max_px: float | None = Field(None, gt=0.0)
     pose_in_view_only: bool = False
+    tape_detach_inputs: bool = False
 
     def pose_consistency_weight(self, ablation: str) -> float:
         if self.pose_consistency is not None:

@@ -221,6 +221,8 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
             flow = out.flows[0] if out.flows is not None else out.initial_flow
             groups = make_df_groups(left_disps[0], flow[:fwd].reshape(b, pairs, 2, h, w).float(),
                                     net.config.depth.max_disp, norm_px)
+            if cfg.tape_detach_inputs:
+                groups = groups.detach()
             tape_poses = net.tape(groups).float()
             terms["pose_consistency"] = pose_consistency(tape_poses, poses.float(), cfg.pose_consistency_reduction)
             weight = pc_factor * cfg.pose_consistency_weight(net.config.ablation)
@@ -232,8 +234,9 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
                 total = total + cfg.rigid_flow * terms["tape_rigid_flow"]
             if cfg.tape_synthesis:
                 T_tape = pose_vector_to_matrix(tape_poses.flatten(0, 1))
+                tape_disps = [t[:fwd].detach() if cfg.tape_detach_inputs else t[:fwd] for t in target_disps]
                 terms["tape_pose"] = _pose_synthesis([p[:fwd] for p in pyr0], [p[:fwd] for p in pyr1],
-                                                     [t[:fwd] for t in target_disps], T_tape, K_pairs[:fwd],
+                                                     tape_disps, T_tape, K_pairs[:fwd],
                                                      base_pairs[:fwd], cfg)
                 total = total + terms["tape_pose"]
         poses = poses.detach()

@@ -54,6 +54,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                                                                "out of the rigid-flow term"),
         pose_in_view_only: Optional[bool] = typer.Option(None, "--pose-in-view-only/--pose-all-pixels",
                                                          help="pose syntheses over in-view pixels only"),
+        tape_detach_inputs: Optional[bool] = typer.Option(
+            None, "--tape-detach-inputs/--tape-trains-inputs",
+            help="TAPE's DF-Groups carry no gradient into DepthNet and F2FPE (default: the preset's)"),
         device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
         cache: Optional[Path] = typer.Option(None, "--cache", help="memory-map resized frames here (large data)"),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
@@ -70,7 +73,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             cfg = preset(config)
             cfg = _with_options(cfg, "model", ablation=ablation, tape=tape)
             cfg = _with_options(cfg, "loss", pose_consistency=pose_consistency, rigid_flow=rigid_flow,
-                                rigid_flow_max_px=rigid_flow_max_px, pose_in_view_only=pose_in_view_only)
+                                rigid_flow_max_px=rigid_flow_max_px, pose_in_view_only=pose_in_view_only,
+                                tape_detach_inputs=tape_detach_inputs)
             if seed is not None:
                 cfg = cfg.model_copy(update={"seed": seed})
             sequences = open_training_sequences(data, sequence_id, work_dir=out / "extract")
