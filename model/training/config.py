@@ -159,7 +159,9 @@ class LossConfig(_Config):
         tape_detach_inputs: TAPE's DF-Groups (DepthNet's disparities and the final flow) and the depth of its
             pose synthesis carry no gradient, so TAPE's terms (``L_pc``, its synthesis, its rigid-flow term)
             train TAPE and, through ``L_pc``, F2FPE's pose (its encoder and pose estimator), but never DepthNet
-            or the FFG (beyond the paper, which trains everything jointly).
+            or the FFG (beyond the paper, which trains everything jointly). Measured with the ``cpu`` preset,
+            ``l_pc`` 0.1 (README): F2FPE 7.02 % t_err on kitti-like drives against 5.96 % trained jointly and
+            4.34 % without TAPE; 22.5 % on malaga-like drives against 25.2 and 26.2 %. Off by default.
     """
 
     alpha: float = 0.85
