@@ -216,10 +216,8 @@ class LearnedEstimator:
         DepthNet's depth of each second frame; returns the poses and which pairs the refinement changed."""
         img0 = torch.stack([p[0] for p in pairs]).to(self.device)
         img1 = torch.stack([p[1] for p in pairs]).to(self.device)
-        disp = net.depth_net(img1)[0][:, :1].float()
+        depth = self._metric_depth(net, img1, calib)
         n = len(pairs)
-        depth = disparity_to_depth(disp, torch.full((n,), calib.fx, device=self.device),
-                                   torch.full((n,), calib.baseline_m, device=self.device), calib.width)
         T0 = torch.from_numpy(np.stack(steps)).float().to(self.device)
         result = refine_relative_poses(rgb_to_gray(img0), rgb_to_gray(img1), depth, K.expand(n, 3, 3), T0,
                                        self.refinement)
@@ -234,14 +232,18 @@ class LearnedEstimator:
             out.append(T)
         return out, accepted
 
+    def _metric_depth(self, net: VOFramework, images: torch.Tensor, calib) -> torch.Tensor:
+        """DepthNet's left depth ``(B,1,h,w)`` metres of ``images (B,3,h,w)`` on this device, at ``calib``."""
+        disp = net.depth_net(images)[0][:, :1].float()
+        n = images.shape[0]
+        return disparity_to_depth(disp, torch.full((n,), calib.fx, device=self.device),
+                                  torch.full((n,), calib.baseline_m, device=self.device), calib.width)
+
     @torch.no_grad()
     def _depths(self, net: VOFramework, queue: list[tuple[int, torch.Tensor]], calib, frames: list[dict],
                 indices: list[int]) -> None:
         images = torch.stack([img for _, img in queue]).to(self.device)
-        disp = net.depth_net(images)[0][:, :1].float()
-        fx = torch.full((len(queue),), calib.fx, device=self.device)
-        baseline = torch.full((len(queue),), calib.baseline_m, device=self.device)
-        depth = disparity_to_depth(disp, fx, baseline, calib.width)[:, 0].cpu().numpy()
+        depth = self._metric_depth(net, images, calib)[:, 0].cpu().numpy()
         for (pos, _), d in zip(queue, depth):
             frames[pos]["median_depth_m"] = float(np.median(d))
             if self.depth_sink is not None:

@@ -178,16 +178,18 @@ class _Level:
         return residual, valid, torch.cat([dI_dP, rotation], dim=-1)
 
 
-def _robust_weights(residual: torch.Tensor, valid: torch.Tensor, huber_k: float,
-                    sigma: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-    """Huber weights ``(B,N)`` (0 where invalid) and the robust standard deviation ``(B,)`` used."""
-    if sigma is None:
-        masked = torch.where(valid, residual.abs(), torch.full_like(residual, float("nan")))
-        sigma = (1.4826 * masked.nanmedian(dim=1).values).nan_to_num(1.0).clamp_min(1e-3)
-    threshold = huber_k * sigma[:, None]
+def _robust_sigma(residual: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Robust standard deviation ``(B,)`` of the valid residuals: 1.4826 x their median absolute value."""
+    masked = torch.where(valid, residual.abs(), torch.full_like(residual, float("nan")))
+    return (1.4826 * masked.nanmedian(dim=1).values).nan_to_num(1.0).clamp_min(1e-3)
+
+
+def _huber_weights(residual: torch.Tensor, valid: torch.Tensor, huber_k: float) -> torch.Tensor:
+    """Huber weights ``(B,N)`` at ``huber_k`` robust standard deviations, 0 where invalid."""
+    threshold = huber_k * _robust_sigma(residual, valid)[:, None]
     weights = torch.where(residual.abs() <= threshold, torch.ones_like(residual),
                           threshold / residual.abs().clamp_min(1e-12))
-    return weights * valid.to(residual.dtype), sigma
+    return weights * valid.to(residual.dtype)
 
 
 def _robust_error(residual: torch.Tensor, valid: torch.Tensor, sigma: torch.Tensor, huber_k: float) -> torch.Tensor:
@@ -224,7 +226,7 @@ def refine_relative_poses(source: torch.Tensor, target: torch.Tensor, target_dep
         level = _Level(s, t, d, scale_intrinsics(K, 0.5**level_index), config)
         for _ in range(config.iterations[level_index]):
             residual, valid, J = level.residuals(T, with_jacobian=True)
-            weights, _ = _robust_weights(residual, valid, config.huber_k)
+            weights = _huber_weights(residual, valid, config.huber_k)
             JW = J * weights[..., None]
             H = JW.transpose(1, 2) @ J
             g = (JW * residual[..., None]).sum(dim=1)
@@ -232,9 +234,9 @@ def refine_relative_poses(source: torch.Tensor, target: torch.Tensor, target_dep
             damped = H + config.damping * torch.diag_embed(diagonal) + 1e-9 * eye
             delta = -torch.linalg.solve(damped, g)
             T = se3_exp(delta) @ T
-    finest = _Level(source, target, target_depth, K, config)
+    finest = level  # the loop ends on the full-resolution level
     residual0, valid0, _ = finest.residuals(T_initial, with_jacobian=False)
-    _, sigma = _robust_weights(residual0, valid0, config.huber_k)
+    sigma = _robust_sigma(residual0, valid0)
     error_before = _robust_error(residual0, valid0, sigma, config.huber_k)
     residual1, valid1, _ = finest.residuals(T, with_jacobian=False)
     error_refined = _robust_error(residual1, valid1, sigma, config.huber_k)
