@@ -229,12 +229,18 @@ def test_train_cli_on_a_folder_sequence(tmp_path):
     runner = CliRunner()
     result = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--steps", "1",
                                          "--out", str(out), "--seed", "3", "--ablation", "baseline+ifg",
-                                         "--l-rigid", "0.3", "--rigid-max-px", "12", "--pose-in-view-only", "-q"])
+                                         "--l-rigid", "0.3", "--rigid-max-px", "12", "--pose-in-view-only",
+                                         "--size", "64x160", "-q"])
     assert result.exit_code == 0, result.output
     assert (out / "last.ckpt").is_file() and (out / "config.json").is_file()
     config = TrainConfig.from_json((out / "config.json").read_text())
     assert (config.preset, config.seed, config.model.ablation, config.steps) == ("cpu", 3, "baseline+ifg", 1)
     assert (config.loss.rigid_flow, config.loss.rigid_flow_max_px, config.loss.pose_in_view_only) == (0.3, 12.0, True)
+    assert (config.model.height, config.model.width) == (64, 160)
+    for size, problem in (("96x300", "multiples of 32"), ("96", "HxW")):
+        wrong = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--size", size,
+                                            "--out", str(tmp_path / "wrong"), "-q"])
+        assert wrong.exit_code == 2 and problem in wrong.output, wrong.output
     zero = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--rigid-max-px", "0",
                                        "--out", str(tmp_path / "zero"), "-q"])
     assert zero.exit_code == 2 and "rigid_flow_max_px" in zero.output

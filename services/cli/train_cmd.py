@@ -30,6 +30,14 @@ def _with_options(cfg, section: str, **options):
     return cfg.model_copy(update={section: type(part).model_validate({**part.model_dump(), **update})})
 
 
+def _parse_size(text: str) -> tuple[int, int]:
+    """``"HxW"`` -> ``(H, W)`` (ValueError naming the problem)."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise ValueError(f"--size must be HxW in pixels, e.g. 128x416, got {text!r}")
+    return int(parts[0]), int(parts[1])
+
+
 def register(app: typer.Typer, bench: typer.Typer) -> None:
     """Add ``tgvo train``, ``tgvo export`` and ``tgvo bench model``."""
 
@@ -43,6 +51,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         out: Path = typer.Option(Path("tgvo-train"), "--out", help="output folder"),
         resume: Optional[Path] = typer.Option(None, "--resume", help="continue from this checkpoint"),
         seed: Optional[int] = typer.Option(None, "--seed", help="random seed (default: the preset's, 0)"),
+        size: Optional[str] = typer.Option(None, "--size", help="network input HxW, multiples of 32 "
+                                           "(default: the preset's, 96x320 for cpu)"),
         ablation: Optional[str] = typer.Option(None, "--ablation",
                                                help="baseline | baseline+ffg | baseline+ifg | f2fpe"),
         tape: Optional[bool] = typer.Option(None, "--tape/--no-tape", help="train with TAPE and l_pc"),
@@ -71,7 +81,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         try:
             cfg = preset(config)
-            cfg = _with_options(cfg, "model", ablation=ablation, tape=tape)
+            height, width = _parse_size(size) if size is not None else (None, None)
+            cfg = _with_options(cfg, "model", ablation=ablation, tape=tape, height=height, width=width)
             cfg = _with_options(cfg, "loss", pose_consistency=pose_consistency, rigid_flow=rigid_flow,
                                 rigid_flow_max_px=rigid_flow_max_px, pose_in_view_only=pose_in_view_only,
                                 tape_detach_inputs=tape_detach_inputs)
