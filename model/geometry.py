@@ -198,3 +198,11 @@ def project_to_rotation(M: np.ndarray) -> np.ndarray:
     D = np.ones(U.shape[:-1])
     D[..., -1] = d
     return (U * D[..., None, :]) @ Vt
+
+
+def average_motions(T_a: np.ndarray, T_b: np.ndarray) -> np.ndarray:
+    """Mean of two estimates of the same small motion ``(...,4,4)``: the rotation nearest the mean rotation
+    matrix and the mean translation (exact to first order in the difference)."""
+    T_a, T_b = np.asarray(T_a, dtype=np.float64), np.asarray(T_b, dtype=np.float64)
+    R = project_to_rotation(0.5 * (T_a[..., :3, :3] + T_b[..., :3, :3]))
+    return make_transform(R, 0.5 * (T_a[..., :3, 3] + T_b[..., :3, 3]))

@@ -14,7 +14,9 @@ With ``refine`` (beyond the paper, off by default) each network step's length is
 alignment of the pair with DepthNet's depth of its second frame (:mod:`model.pose_refinement`, ``length``
 mode: the network's rotation and direction of travel are kept). The step length then follows DepthNet's
 metric depth, which is right on the rig the model was trained or fine-tuned on and wrong on another: the
-service turns it on by default only for jobs that fine-tune first.
+service turns it on by default only for jobs that fine-tune first. With ``mirror_average`` (beyond the paper, off
+by default) each step is the mean of the network's reading of the pair and of the mirrored pair, the flipped
+right images (:mod:`model.mirror`).
 
 Loaded networks are cached per process, keyed by (checkpoint path, its mtime, device, parts), so a worker
 reuses a model across jobs and picks up a replaced checkpoint file.
@@ -27,7 +29,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -35,7 +37,8 @@ import torch
 from model.checkpoint import load_framework
 from model.errors import InputError
 from model.estimator import CancelFn, EstimateResult, ProgressFn, check_cancel
-from model.geometry import pose_vector_to_matrix, project_to_rotation, rotation_angle
+from model.geometry import average_motions, pose_vector_to_matrix, project_to_rotation, rotation_angle
+from model.mirror import left_motion_from_mirrored, mirrored_intrinsics
 from model.networks.depth_net import disparity_to_depth
 from model.networks.framework import VOFramework
 from model.pose_refinement import RefinementConfig, refine_relative_poses, rgb_to_gray
@@ -73,6 +76,17 @@ def load_cached(checkpoint_path: str | Path, device: torch.device,
         return net, config
 
 
+class _Pair(NamedTuple):
+    """A queued frame pair: left images ``(3,h,w)`` in [0,1] at the network size, the stop detector's verdict,
+    and, for mirror averaging only, the horizontally flipped right images."""
+
+    img_t: torch.Tensor
+    img_t1: torch.Tensor
+    motion: CameraMotion
+    mirrored_t: torch.Tensor | None = None
+    mirrored_t1: torch.Tensor | None = None
+
+
 def clear_cache() -> None:
     """Forget every cached network (tests, or to free memory)."""
     with _cache_lock:
@@ -94,13 +108,16 @@ class LearnedEstimator:
         refine: refine each network pose by direct photometric alignment with DepthNet's depth of the pair's
             second frame (:mod:`model.pose_refinement`; beyond the paper, builds DepthNet).
         refinement: the refinement's settings.
+        mirror_average: also run the pose network on each mirrored pair (flipped right images) and average
+            the two readings (:mod:`model.mirror`; beyond the paper, twice the pose network's time).
     """
 
     name = "learned"
 
     def __init__(self, checkpoint_path: str | Path, device: str = "auto", batch_size: int = 8,
                  with_depth: bool = False, hold_stationary: bool = True, depth_sink: DepthSink | None = None,
-                 refine: bool = False, refinement: RefinementConfig = RefinementConfig()) -> None:
+                 refine: bool = False, refinement: RefinementConfig = RefinementConfig(),
+                 mirror_average: bool = False) -> None:
         if batch_size < 1:
             raise ValueError("batch_size must be >= 1")
         self.checkpoint_path = Path(checkpoint_path)
@@ -111,6 +128,7 @@ class LearnedEstimator:
         self.depth_sink = depth_sink
         self.refine = refine
         self.refinement = refinement
+        self.mirror_average = mirror_average
 
     def _model(self) -> tuple[VOFramework, TrainConfig]:
         parts = ("pose", "depth") if self.with_depth or self.refine else ("pose",)
@@ -132,9 +150,10 @@ class LearnedEstimator:
         stamps: list[float] = []
         frames: list[dict[str, Any]] = []
         steps: list[np.ndarray] = []
-        pending: list[tuple[torch.Tensor, torch.Tensor, CameraMotion]] = []  # (img_t, img_t1, motion) of queued pairs
+        pending: list[_Pair] = []
         depth_queue: list[tuple[int, torch.Tensor]] = []
         prev: torch.Tensor | None = None
+        prev_mirrored: torch.Tensor | None = None
         started = time.perf_counter()
         network_s = 0.0
         refined = 0
@@ -143,14 +162,13 @@ class LearnedEstimator:
             nonlocal network_s, refined
             if pending:
                 t0 = time.perf_counter()
-                poses = self._predict(net, pending, K)
+                poses, steps_T = self._predict(net, pending, K, calib)
                 dt = time.perf_counter() - t0
                 network_s += dt
-                steps_T = [pose_vector_to_matrix(vector) for vector in poses]
                 if self.refine:
                     steps_T, accepted = self._refine(net, pending, steps_T, K, calib)
                     refined += int(accepted.sum())
-                for (_, _, motion), vector, T_net in zip(pending, poses, steps_T):
+                for (_, _, motion, *_), vector, T_net in zip(pending, poses, steps_T):
                     T = hold_step(T_net, motion)
                     steps.append(T)
                     frame = frames[len(steps)]
@@ -167,17 +185,17 @@ class LearnedEstimator:
                 progress(len(indices), total)
 
         for frame in sequence:
-            left = resize_rgb(frame.left, w, h)
-            img = torch.from_numpy(np.ascontiguousarray(left)).permute(2, 0, 1).float().div_(255.0)
+            img = _network_image(frame.left, w, h)
+            mirrored = _network_image(frame.right, w, h).flip(-1) if self.mirror_average else None
             motion = detector.update_motion(frame.left) if detector is not None else CameraMotion.MOVING
             indices.append(int(frame.index))
             stamps.append(float(frame.timestamp_s))
             frames.append({"index": int(frame.index), "stationary": False, "time_ms": 0.0})
             if prev is not None:
-                pending.append((prev, img, motion))
+                pending.append(_Pair(prev, img, motion, prev_mirrored, mirrored))
             if self.with_depth:
                 depth_queue.append((len(indices) - 1, img))
-            prev = img
+            prev, prev_mirrored = img, mirrored
             if len(pending) >= self.batch_size or len(depth_queue) >= self.batch_size:
                 flush()
         flush()
@@ -192,6 +210,7 @@ class LearnedEstimator:
             "input_size": [h, w], "batch_size": self.batch_size, "pairs": len(steps),
             "hold_stationary": self.hold_stationary,
             "refine": self.refine, "refined_pairs": refined if self.refine else None,
+            "mirror_average": self.mirror_average,
             "stationary_frames": int(sum(f["stationary"] for f in frames)),
             "rotation_only_frames": int(sum(f.get("motion") == CameraMotion.ROTATING.value for f in frames)),
             "network_pairs_per_s": len(steps) / network_s if network_s > 0 else None,
@@ -199,23 +218,38 @@ class LearnedEstimator:
         }
         return EstimateResult(trajectory=trajectory, frames=frames, info=info)
 
+    def _predict(self, net: VOFramework, pairs: list[_Pair], K: torch.Tensor, calib
+                 ) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The network's pose vectors ``(P,6)`` of ``T_t_t1`` for the queued pairs (the direct reading) and the
+        ``(4,4)`` steps: the direct reading, or with ``mirror_average`` its mean with the mirrored one."""
+        vectors = self._pose_vectors(net, [p.img_t for p in pairs], [p.img_t1 for p in pairs], K)
+        steps = [pose_vector_to_matrix(vector) for vector in vectors]
+        if self.mirror_average:
+            K_mirrored = torch.tensor(mirrored_intrinsics(calib.K, calib.width), dtype=torch.float32,
+                                      device=self.device)
+            mirrored = self._pose_vectors(net, [p.mirrored_t for p in pairs], [p.mirrored_t1 for p in pairs],
+                                          K_mirrored)
+            steps = [average_motions(T, left_motion_from_mirrored(pose_vector_to_matrix(v), calib.baseline_m))
+                     for T, v in zip(steps, mirrored)]
+        return vectors, steps
+
     @torch.no_grad()
-    def _predict(self, net: VOFramework, pairs: list[tuple[torch.Tensor, torch.Tensor, bool]],
-                 K: torch.Tensor) -> np.ndarray:
-        """Pose vectors ``(P,6)`` of ``T_t_t1`` for queued pairs."""
-        img0 = torch.stack([p[0] for p in pairs]).to(self.device)
-        img1 = torch.stack([p[1] for p in pairs]).to(self.device)
+    def _pose_vectors(self, net: VOFramework, images_t: list[torch.Tensor], images_t1: list[torch.Tensor],
+                      K: torch.Tensor) -> np.ndarray:
+        """Pose vectors ``(P,6)`` of ``T_t_t1`` for image pairs ``(3,h,w)`` taken with intrinsics ``K``."""
+        img0 = torch.stack(images_t).to(self.device)
+        img1 = torch.stack(images_t1).to(self.device)
         with torch.autocast(device_type=self.device.type, dtype=torch.bfloat16, enabled=self.device.type == "cuda"):
-            out = net.pose_net(img0, img1, K.expand(len(pairs), 3, 3), need_flow=False)
+            out = net.pose_net(img0, img1, K.expand(len(images_t), 3, 3), need_flow=False)
         return out.pose.float().cpu().numpy().astype(np.float64)
 
     @torch.no_grad()
-    def _refine(self, net: VOFramework, pairs: list[tuple[torch.Tensor, torch.Tensor, CameraMotion]],
+    def _refine(self, net: VOFramework, pairs: list[_Pair],
                 steps: list[np.ndarray], K: torch.Tensor, calib) -> tuple[list[np.ndarray], np.ndarray]:
         """The queued pairs' ``T_t_t1`` refined by :func:`model.pose_refinement.refine_relative_poses` with
         DepthNet's depth of each second frame; returns the poses and which pairs the refinement changed."""
-        img0 = torch.stack([p[0] for p in pairs]).to(self.device)
-        img1 = torch.stack([p[1] for p in pairs]).to(self.device)
+        img0 = torch.stack([p.img_t for p in pairs]).to(self.device)
+        img1 = torch.stack([p.img_t1 for p in pairs]).to(self.device)
         depth = self._metric_depth(net, img1, calib)
         n = len(pairs)
         T0 = torch.from_numpy(np.stack(steps)).float().to(self.device)
@@ -248,3 +282,9 @@ class LearnedEstimator:
             frames[pos]["median_depth_m"] = float(np.median(d))
             if self.depth_sink is not None:
                 self.depth_sink(indices[pos], d.astype(np.float32))
+
+
+def _network_image(rgb: np.ndarray, width: int, height: int) -> torch.Tensor:
+    """An ``(H,W,3)`` uint8 image -> ``(3,height,width)`` float32 in [0,1] at the network size."""
+    small = resize_rgb(rgb, width, height)
+    return torch.from_numpy(np.ascontiguousarray(small)).permute(2, 0, 1).float().div_(255.0)

@@ -9,6 +9,8 @@ Estimators, each scored with the KITTI metric without alignment (stereo gives me
 * ``F2FPE``: the learned default checkpoint's pose path (the paper's inference), with stationary hold;
 * ``F2FPE+refine`` (with ``refine``): the same with each step's length refined by direct photometric alignment
   against DepthNet's depth (:mod:`model.pose_refinement`, beyond the paper);
+* ``F2FPE+mirror`` (with ``mirror_average``): the same averaged with the network's reading of the mirrored pair
+  (:mod:`model.mirror`, beyond the paper);
 * ``TAPE``: the same checkpoint's TAPE over windows (:mod:`model.tape_estimator`), training-only in the paper;
 * every extra checkpoint given as a variant (the ablation rows: the Baseline, F2FPE trained without TAPE...),
   labelled from its own config by :func:`variant_label`;
@@ -98,7 +100,8 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, float
 
 def run_accuracy_bench(checkpoint: Path, variants: Sequence[Path], sequences: Sequence[BenchSequence],
                        cache_dir: Path, run: RunFn, *, classical: bool = True,
-                       tape: bool = True, refine: bool = False, workers: int = 1, device: str = "cpu",
+                       tape: bool = True, refine: bool = False, mirror_average: bool = False, workers: int = 1,
+                       device: str = "cpu",
                        show_progress: bool = True, on_result: ResultSink | None = None) -> dict[str, Any]:
     """Score every estimator on every sequence; returns the bench's JSON document (see the module doc).
 
@@ -108,7 +111,7 @@ def run_accuracy_bench(checkpoint: Path, variants: Sequence[Path], sequences: Se
         sequences: the drives to render (cached) and score.
         cache_dir: where rendered drives are kept.
         run: runs an estimator on a sequence (progress bars are the caller's business).
-        classical, tape, refine: include those estimators.
+        classical, tape, refine, mirror_average: include those estimators.
         workers: render processes.
         device: for the learned estimators.
         on_result: called with every scored result.
@@ -125,6 +128,9 @@ def run_accuracy_bench(checkpoint: Path, variants: Sequence[Path], sequences: Se
     if refine:
         estimators.append(("F2FPE+refine", checkpoint.name,
                            lambda: LearnedEstimator(checkpoint, device=device, refine=True)))
+    if mirror_average:
+        estimators.append(("F2FPE+mirror", checkpoint.name,
+                           lambda: LearnedEstimator(checkpoint, device=device, mirror_average=True)))
     if tape and default_config.model.tape:
         estimators.append(("TAPE", checkpoint.name, lambda: TapeEstimator(checkpoint, device=device)))
     ablation_rows = {default_label: ("F2FPE", checkpoint.name)}  # ablation label -> (row estimator, file)

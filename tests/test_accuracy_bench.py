@@ -43,10 +43,10 @@ def test_bench_scores_each_estimator_on_each_drive(tmp_path):
         "--variant", str(no_tape),
         "--kitti-seeds", "7", "--kitti-frames", "25", "--malaga-seeds", "8", "--malaga-frames", "12",
         "--scale", "0.25", "--cache-dir", str(tmp_path / "cache"), "--workers", "1", "--no-progress",
-        "--plots", str(tmp_path / "plots"), "--refine"])
+        "--plots", str(tmp_path / "plots"), "--refine", "--mirror-average"])
     assert result.exit_code == 0, result.output
     report = json.loads(out.read_text())
-    estimators = ["F2FPE", "F2FPE+refine", "TAPE", "Baseline", "F2FPE (no_tape.ckpt)", "classical"]
+    estimators = ["F2FPE", "F2FPE+refine", "F2FPE+mirror", "TAPE", "Baseline", "F2FPE (no_tape.ckpt)", "classical"]
     assert [(r["preset"], r["estimator"]) for r in report["rows"]] == (
         [("kitti-like", e) for e in estimators] + [("malaga-like", e) for e in estimators])
     assert [s["image_size"] for s in report["sequences"]] == [[94, 310], [192, 256]]

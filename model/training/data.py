@@ -22,6 +22,7 @@ import torch
 from model.atomic import atomic_write_text
 from model.camera import StereoCalibration, parse_image_size
 from model.errors import InputError
+from model.mirror import MIRROR_X, mirrored_intrinsics
 from model.sequence import StereoSequence
 from model.training.config import DataConfig
 from model.training.objective import Batch
@@ -127,9 +128,6 @@ def relative_ground_truth(sequence: StereoSequence, indices: np.ndarray) -> np.n
         return None
 
 
-MIRROR_X = np.diag([-1.0, 1.0, 1.0, 1.0])
-
-
 def mirror_window(frames: np.ndarray, K: np.ndarray, T_gt: np.ndarray | None
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """A window of stereo frames as the mirror image of its world (``x -> -x``) seen through the same rig.
@@ -145,9 +143,7 @@ def mirror_window(frames: np.ndarray, K: np.ndarray, T_gt: np.ndarray | None
         ``T' = M T M`` with ``M = diag(-1, 1, 1, 1)`` (yaw, roll and x translation change sign).
     """
     mirrored = np.ascontiguousarray(frames[:, ::-1, :, ::-1])
-    K_mirrored = np.array(K, dtype=np.float64, copy=True)
-    K_mirrored[0, 2] = frames.shape[3] - 1 - K[0, 2]
-    return mirrored, K_mirrored, None if T_gt is None else MIRROR_X @ T_gt @ MIRROR_X
+    return mirrored, mirrored_intrinsics(K, frames.shape[3]), None if T_gt is None else MIRROR_X @ T_gt @ MIRROR_X
 
 
 class WindowSampler:

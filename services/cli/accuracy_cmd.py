@@ -44,6 +44,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         tape: bool = typer.Option(True, "--tape/--no-tape", help="score TAPE's own poses too"),
         refine: bool = typer.Option(False, "--refine/--no-refine",
                                     help="also score F2FPE with photometric step-length refinement"),
+        mirror_average: bool = typer.Option(False, "--mirror-average/--no-mirror-average",
+                                            help="also score F2FPE averaged with its reading of the mirrored pair"),
         plots: Optional[Path] = typer.Option(None, "--plots", help="write each drive's top view here (PNG)"),
         cache_dir: Path = typer.Option(DEFAULT_CACHE, "--cache-dir", help="rendered drives are kept here"),
         workers: int = typer.Option(2, "--workers", min=1, help="render processes"),
@@ -84,7 +86,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             return _run_with_bar(estimator, sequence, desc, progress)
 
         report = run_accuracy_bench(checkpoint_path, variant, specs, cache_dir, run, classical=classical, tape=tape,
-                                    refine=refine,
+                                    refine=refine, mirror_average=mirror_average,
                                     workers=workers, device=device, show_progress=progress,
                                     on_result=keep if plots is not None else None)
         report["options"] = {"kitti_seeds": _seeds(kitti_seeds), "kitti_frames": kitti_frames,
