@@ -24,18 +24,26 @@ from tests.test_networks import tiny_model_config
 H, W = 64, 160
 
 
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    torch.manual_seed(3)
+def biased_checkpoint(path, seed: int, rotation_bias, translation_bias, weight_scale: float = 1.0):
+    """A tiny untrained framework at ``H x W`` whose pose head's last layers have the given biases and weights
+    scaled by ``weight_scale`` (clearly non-zero motions; the larger the scale, the more they depend on the
+    images), saved at ``path``."""
+    torch.manual_seed(seed)
     config = TrainConfig(preset="test", model=tiny_model_config(H, W))
     net = VOFramework(config.model)
-    # make the untrained pose head produce clearly non-zero motions, so integration is visible
     head = net.pose_net.pose_estimator
-    head.rotation[-1].bias.data = torch.tensor([0.02, -0.01, 0.03])
-    head.translation[-1].bias.data = torch.tensor([0.1, -0.05, 0.5])
-    path = tmp_path_factory.mktemp("ckpt") / "model.ckpt"
+    for layer, bias in ((head.rotation[-1], rotation_bias), (head.translation[-1], translation_bias)):
+        layer.weight.data *= weight_scale
+        layer.bias.data = torch.tensor(bias, dtype=torch.float32)
     save_checkpoint(path, net, config)
     return path
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    # the untrained pose head produces clearly non-zero motions, so integration is visible
+    return biased_checkpoint(tmp_path_factory.mktemp("ckpt") / "model.ckpt", 3, [0.02, -0.01, 0.03],
+                             [0.1, -0.05, 0.5])
 
 
 @pytest.fixture(scope="module")

@@ -8,16 +8,13 @@ import numpy as np
 import pytest
 import torch
 
-from model.checkpoint import save_checkpoint
 from model.geometry import (average_motions, axis_angle_to_matrix, make_transform, pose_vector_to_matrix,
                             se3_inverse)
 from model.inference import LearnedEstimator, load_cached
 from model.mirror import MIRROR_X, left_motion_from_mirrored, mirrored_intrinsics
-from model.networks.framework import VOFramework
-from model.training.config import TrainConfig
 from model.training.data import resize_rgb
 from tests import plane_scene as ps
-from tests.test_networks import tiny_model_config
+from tests.test_inference import H, W, biased_checkpoint
 
 RNG = np.random.default_rng(7)
 
@@ -59,21 +56,11 @@ def test_average_motions_is_the_midpoint_of_two_readings():
     np.testing.assert_allclose(average_motions(T_a, T_a), T_a, atol=1e-12)
 
 
-H, W = 64, 160
-
-
 @pytest.fixture(scope="module")
 def checkpoint(tmp_path_factory):
-    torch.manual_seed(5)
-    config = TrainConfig(preset="test", model=tiny_model_config(H, W))
-    net = VOFramework(config.model)
-    head = net.pose_net.pose_estimator  # clearly non-zero motions that depend on the images and intrinsics
-    for layer, bias in ((head.rotation[-1], [0.01, 0.03, -0.02]), (head.translation[-1], [0.2, -0.05, 0.6])):
-        layer.weight.data *= 300.0
-        layer.bias.data = torch.tensor(bias)
-    path = tmp_path_factory.mktemp("ckpt") / "model.ckpt"
-    save_checkpoint(path, net, config)
-    return path
+    # clearly non-zero motions that depend on the images and the intrinsics
+    return biased_checkpoint(tmp_path_factory.mktemp("ckpt") / "model.ckpt", 5, [0.01, 0.03, -0.02],
+                             [0.2, -0.05, 0.6], weight_scale=300.0)
 
 
 def test_mirror_averaging_means_the_direct_and_the_mirrored_reading(checkpoint):
