@@ -127,7 +127,7 @@ def parse_image_size(text: str) -> tuple[int, int]:
     try:
         height, width = (int(v) for v in text.lower().split("x"))
     except ValueError:
-        raise InputError(f"image size must look like 256x512 (height x width), got {text!r}",
+        raise InputError(f"image size must be HxW (height x width in pixels, e.g. 256x512), got {text!r}",
                          code="bad_option") from None
     if height < 16 or width < 16:
         raise InputError(f"image size must be at least 16x16, got {text!r}", code="bad_option")

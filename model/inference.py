@@ -168,7 +168,8 @@ class LearnedEstimator:
                 if self.refine:
                     steps_T, accepted = self._refine(net, pending, steps_T, K, calib)
                     refined += int(accepted.sum())
-                for (_, _, motion, *_), vector, T_net in zip(pending, poses, steps_T):
+                for pair, vector, T_net in zip(pending, poses, steps_T):
+                    motion = pair.motion
                     T = hold_step(T_net, motion)
                     steps.append(T)
                     frame = frames[len(steps)]

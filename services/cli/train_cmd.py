@@ -30,14 +30,6 @@ def _with_options(cfg, section: str, **options):
     return cfg.model_copy(update={section: type(part).model_validate({**part.model_dump(), **update})})
 
 
-def _parse_size(text: str) -> tuple[int, int]:
-    """``"HxW"`` -> ``(H, W)`` (ValueError naming the problem)."""
-    parts = text.lower().split("x")
-    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
-        raise ValueError(f"--size must be HxW in pixels, e.g. 128x416, got {text!r}")
-    return int(parts[0]), int(parts[1])
-
-
 def register(app: typer.Typer, bench: typer.Typer) -> None:
     """Add ``tgvo train``, ``tgvo export`` and ``tgvo bench model``."""
 
@@ -74,6 +66,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         """Train DepthNet, F2FPE and TAPE self-supervised on stereo sequences."""
         from tqdm import tqdm
 
+        from model.camera import parse_image_size
         from model.errors import InputError
         from model.training.config import preset
         from model.training.data import open_training_sequences
@@ -81,7 +74,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         try:
             cfg = preset(config)
-            height, width = _parse_size(size) if size is not None else (None, None)
+            height, width = parse_image_size(size) if size is not None else (None, None)
             cfg = _with_options(cfg, "model", ablation=ablation, tape=tape, height=height, width=width)
             cfg = _with_options(cfg, "loss", pose_consistency=pose_consistency, rigid_flow=rigid_flow,
                                 rigid_flow_max_px=rigid_flow_max_px, pose_in_view_only=pose_in_view_only,
