@@ -54,6 +54,7 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=None, help="default: 800 kitti-like, 600 malaga-like")
     parser.add_argument("--dis-preset", default="medium", choices=["ultrafast", "fast", "medium"])
     parser.add_argument("--upsample", type=int, default=2)
+    parser.add_argument("--passes", type=int, default=1, help="DIS passes (model.networks.dis_flow)")
     parser.add_argument("--size", default="96x320", help="network input HxW")
     args = parser.parse_args()
     frames = args.frames or (800 if args.preset == "kitti-like" else 600)
@@ -62,7 +63,7 @@ def main() -> None:
     scenario = make_scenario(args.preset, frames, args.seed, stops="auto",
                              size=(round(native.height * 0.5), round(native.width * 0.5)))
     K = scenario.calibration.scaled_to(width, height).K
-    ifg = DISFlow(args.dis_preset, args.upsample)
+    ifg = DISFlow(args.dis_preset, args.upsample, args.passes)
 
     def as_tensor(rgb: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(resize_rgb(rgb, width, height)).permute(2, 0, 1)[None].float() / 255.0
@@ -77,7 +78,7 @@ def main() -> None:
         view = nxt
     gt = scenario.ground_truth
     report = evaluate(gt, Trajectory.from_relative(np.stack(steps), gt.timestamps_s, np.arange(frames)))
-    print(f"{args.preset} seed {args.seed}, DIS {args.dis_preset} x{args.upsample} at {width}x{height}: "
+    print(f"{args.preset} seed {args.seed}, DIS {args.dis_preset} x{args.upsample}, {args.passes} pass(es) at {width}x{height}: "
           f"t_err {report.t_err_pct:.2f} %, r_err {report.r_err_deg_per_100m:.2f} deg/100m")
 
 

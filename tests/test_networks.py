@@ -150,9 +150,35 @@ def test_dis_upsampling_halves_the_flow_error_on_a_fast_rendered_road():
     assert median_epe[2] < 0.75 * median_epe[1] and median_epe[2] < 0.5, median_epe
 
 
-def test_dis_rejects_a_bad_upsampling_factor():
+def test_a_residual_dis_pass_reads_the_fast_road_closer_to_its_length():
+    """``passes=2`` (the second pass on the image warped by the first flow): on a real rendered pair at over
+    1 m/frame, at 96x320 as the trainer feeds it, the flow on fast pixels (over 4 px) is read closer to its
+    true length and its median end-point error falls below 0.95x that of one pass."""
+    scenario = make_scenario("kitti-like", 60, 7, size=(192, 640), stops="none")
+    view, nxt = scenario.render(40, with_flow=True), scenario.render(41, with_flow=False)
+    true_flow = cv2.resize(view.flow_px, (320, 96), interpolation=cv2.INTER_AREA) / 2.0
+    valid = cv2.resize(view.flow_valid.astype(np.float32), (320, 96), interpolation=cv2.INTER_AREA) == 1.0
+    true_len = np.linalg.norm(true_flow, axis=2)
+    fast = valid & (true_len > 4.0)
+    assert fast.sum() > 500
+
+    def as_tensor(rgb):
+        return torch.from_numpy(resize_rgb(rgb, 320, 96)).permute(2, 0, 1)[None].float() / 255.0
+
+    median_epe, length_ratio = {}, {}
+    for passes in (1, 2):
+        flow = DISFlow("medium", 2, passes)(as_tensor(view.left), as_tensor(nxt.left))[0].permute(1, 2, 0).numpy()
+        median_epe[passes] = float(np.median(np.linalg.norm(flow - true_flow, axis=2)[fast]))
+        length_ratio[passes] = float(np.median(np.linalg.norm(flow, axis=2)[fast] / true_len[fast]))
+    assert median_epe[2] < 0.95 * median_epe[1], median_epe  # measured 0.37 against 0.41 px
+    assert abs(1.0 - length_ratio[2]) < 0.8 * abs(1.0 - length_ratio[1]), length_ratio  # 0.991 against 0.985
+
+
+def test_dis_rejects_a_bad_upsampling_factor_or_pass_count():
     with pytest.raises(ValueError, match="upsample"):
         DISFlow("fast", 0)
+    with pytest.raises(ValueError, match="passes"):
+        DISFlow("fast", 1, 0)
 
 
 @pytest.mark.parametrize("h,w", SIZES)

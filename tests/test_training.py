@@ -57,19 +57,23 @@ def test_presets_validate_and_round_trip_through_json():
 
 
 def test_configs_saved_before_dis_upsampling_keep_plain_dis():
-    """A checkpoint config written before ``dis_upsample`` existed builds the IFG it was trained with."""
+    """A checkpoint config written before ``dis_upsample`` / ``dis_passes`` existed builds the IFG it was trained
+    with."""
     from model.networks.framework import build_ifg
 
     saved = json.loads(preset("cpu").to_json())
     del saved["model"]["ifg"]["dis_upsample"]
+    del saved["model"]["ifg"]["dis_passes"]
     saved["model"]["ifg"]["dis_preset"] = "fast"
     old = TrainConfig.from_json(json.dumps(saved))
     ifg = build_ifg(old.model)
-    assert (ifg.preset, ifg.upsample) == ("fast", 1)
+    assert (ifg.preset, ifg.upsample, ifg.passes) == ("fast", 1, 1)
     new = build_ifg(preset("cpu").model)
     assert (new.preset, new.upsample) == ("medium", 2)
     with pytest.raises(ValueError, match="dis_upsample"):
         IFGConfig(dis_upsample=0)
+    with pytest.raises(ValueError, match="dis_passes"):
+        IFGConfig(dis_passes=0)
 
 
 def test_pose_consistency_weight_follows_the_paper():
@@ -230,13 +234,16 @@ def test_train_cli_on_a_folder_sequence(tmp_path):
     result = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--steps", "1",
                                          "--out", str(out), "--seed", "3", "--ablation", "baseline+ifg",
                                          "--l-rigid", "0.3", "--rigid-max-px", "12", "--pose-in-view-only",
-                                         "--size", "64x160", "-q"])
+                                         "--size", "64x160", "--dis-passes", "2", "-q"])
     assert result.exit_code == 0, result.output
     assert (out / "last.ckpt").is_file() and (out / "config.json").is_file()
     config = TrainConfig.from_json((out / "config.json").read_text())
     assert (config.preset, config.seed, config.model.ablation, config.steps) == ("cpu", 3, "baseline+ifg", 1)
     assert (config.loss.rigid_flow, config.loss.rigid_flow_max_px, config.loss.pose_in_view_only) == (0.3, 12.0, True)
-    assert (config.model.height, config.model.width) == (64, 160)
+    assert (config.model.height, config.model.width, config.model.ifg.dis_passes) == (64, 160, 2)
+    too_many = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--dis-passes", "5",
+                                           "--out", str(tmp_path / "passes"), "-q"])
+    assert too_many.exit_code == 2 and "dis_passes" in too_many.output, too_many.output
     for size, problem in (("96x300", "multiples of 32"), ("96", "HxW")):
         wrong = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--size", size,
                                             "--out", str(tmp_path / "wrong"), "-q"])

@@ -26,7 +26,7 @@ def build_ifg(cfg: ModelConfig) -> nn.Module:
     """The initial flow generator of ``cfg`` (PWC-Net or DIS)."""
     ifg_cfg = cfg.ifg
     if ifg_cfg.kind == "dis":
-        return DISFlow(ifg_cfg.dis_preset, ifg_cfg.dis_upsample)
+        return DISFlow(ifg_cfg.dis_preset, ifg_cfg.dis_upsample, ifg_cfg.dis_passes)
     net = PWCNet(ifg_cfg.pwc_pyramid_widths, ifg_cfg.search_range, ifg_cfg.pwc_estimator_widths,
                  ifg_cfg.pwc_context_widths)
     if not ifg_cfg.trainable:

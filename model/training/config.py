@@ -44,7 +44,9 @@ class DepthNetConfig(_Config):
 
 
 class IFGConfig(_Config):
-    """Initial flow generator: ``pwc`` (PWC-Net, learns unless ``trainable`` is False) or ``dis`` (OpenCV)."""
+    """Initial flow generator: ``pwc`` (PWC-Net, learns unless ``trainable`` is False) or ``dis`` (OpenCV:
+    ``dis_preset`` on images upsampled ``dis_upsample`` times, ``dis_passes`` passes; see
+    :mod:`model.networks.dis_flow`)."""
 
     kind: Literal["pwc", "dis"] = "pwc"
     trainable: bool = True
@@ -54,6 +56,7 @@ class IFGConfig(_Config):
     search_range: int = 4
     dis_preset: Literal["ultrafast", "fast", "medium"] = "fast"
     dis_upsample: int = Field(1, ge=1, le=4)
+    dis_passes: int = Field(1, ge=1, le=4)
 
 
 class PoseNetConfig(_Config):

@@ -59,6 +59,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         tape_detach_inputs: Optional[bool] = typer.Option(
             None, "--tape-detach-inputs/--tape-trains-inputs",
             help="TAPE's DF-Groups carry no gradient into DepthNet and F2FPE (default: the preset's)"),
+        dis_passes: Optional[int] = typer.Option(None, "--dis-passes", min=1,
+                                                 help="DIS IFG passes, the later ones on the residual motion"),
         device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
         cache: Optional[Path] = typer.Option(None, "--cache", help="memory-map resized frames here (large data)"),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
@@ -76,6 +78,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             cfg = preset(config)
             height, width = parse_image_size(size) if size is not None else (None, None)
             cfg = _with_options(cfg, "model", ablation=ablation, tape=tape, height=height, width=width)
+            if dis_passes is not None:
+                cfg = _with_options(cfg, "model", ifg={**cfg.model.ifg.model_dump(), "dis_passes": dis_passes})
             cfg = _with_options(cfg, "loss", pose_consistency=pose_consistency, rigid_flow=rigid_flow,
                                 rigid_flow_max_px=rigid_flow_max_px, pose_in_view_only=pose_in_view_only,
                                 tape_detach_inputs=tape_detach_inputs)
