@@ -1,0 +1,97 @@
+"""Where a learned model's drift comes from: per-axis rotation bias, step length, and two oracle scores.
+
+For each held-out drive (rendered as ``tgvo bench accuracy`` renders them, from the same cache) the checkpoint's
+F2FPE steps ``T_t_t1`` are compared with the ground truth's, frame by frame, on the frames that move (over 5 cm):
+
+* ``bias_deg_per_frame``: the mean error of the Euler angles ``[rx, ry, rz]`` (pitch, yaw, roll in the camera
+  frame: x right, y down, z forward), degrees per frame. A constant bias integrates linearly along the drive,
+  and 0.01 deg/frame is about 1 deg per 100 m at 1.2 m/frame;
+* ``spread_deg_per_frame``: their standard deviation, and ``true_rate_deg_per_frame``: the truth's own mean;
+* ``length_ratio``: the estimated path length over the true one;
+* ``t_err / r_err``: the KITTI metric as the bench scores it, then with every step's rotation replaced by the
+  true one (``true_rotations``: what the translations alone cost) and with only the yaw kept from the estimate
+  (``yaw_only``: what the yaw errors alone cost).
+
+    python scripts/pose_error_breakdown.py --checkpoint default --seeds 1,3,4
+
+The numbers are diagnostics for the README's accuracy section; they need the renderer's ground truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from model.evaluation import evaluate
+from model.geometry import euler_to_matrix, matrix_to_euler, se3_inverse
+from model.inference import LearnedEstimator
+from model.synthetic.cache import cached_synthetic_sequence
+from model.synthetic.presets import preset_calibration
+from model.trajectory import Trajectory
+
+MOVING_M = 0.05
+YAW = 1  # ry: the camera's y axis points down, so yaw is the rotation about it
+
+
+def relative_steps(T_world_cam: np.ndarray) -> np.ndarray:
+    """Poses ``(N,4,4)`` -> steps ``T_t_t1 (N-1,4,4)``."""
+    return np.stack([se3_inverse(a) @ b for a, b in zip(T_world_cam[:-1], T_world_cam[1:])])
+
+
+def breakdown(gt: Trajectory, estimate: Trajectory) -> dict:
+    """The module doc's figures for one drive (both trajectories on the same frames)."""
+    steps_true, steps_est = relative_steps(gt.T_world_cam), relative_steps(estimate.T_world_cam)
+    euler_true, euler_est = matrix_to_euler(steps_true[:, :3, :3]), matrix_to_euler(steps_est[:, :3, :3])
+    length_true = np.linalg.norm(steps_true[:, :3, 3], axis=1)
+    length_est = np.linalg.norm(steps_est[:, :3, 3], axis=1)
+    moving = length_true > MOVING_M
+
+    def score(steps: np.ndarray) -> list[float]:
+        report = evaluate(gt, Trajectory.from_relative(steps, gt.timestamps_s, gt.frame_indices), alignment="none")
+        return [round(report.t_err_pct, 2), round(report.r_err_deg_per_100m, 2)]
+
+    true_rotations = steps_est.copy()
+    true_rotations[:, :3, :3] = steps_true[:, :3, :3]
+    yaw_only = steps_true.copy()
+    mixed = euler_true.copy()
+    mixed[:, YAW] = euler_est[:, YAW]
+    yaw_only[:, :3, :3] = euler_to_matrix(mixed)
+    return {
+        "bias_deg_per_frame": np.degrees(euler_est - euler_true)[moving].mean(axis=0).round(4).tolist(),
+        "spread_deg_per_frame": np.degrees(euler_est - euler_true)[moving].std(axis=0).round(4).tolist(),
+        "true_rate_deg_per_frame": np.degrees(euler_true)[moving].mean(axis=0).round(4).tolist(),
+        "length_ratio": round(float(length_est[moving].sum() / length_true[moving].sum()), 4),
+        "t_err_r_err": score(steps_est),
+        "true_rotations": score(true_rotations),
+        "yaw_only": score(yaw_only),
+    }
+
+
+def main() -> None:
+    from services.worker.pipeline import default_checkpoint_resolver
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", default="default")
+    parser.add_argument("--seeds", default="1,3,4", help="held-out kitti-like seeds")
+    parser.add_argument("--frames", type=int, default=800)
+    parser.add_argument("--cache-dir", type=Path, default=Path("/tmp/tgvo-cache"))
+    args = parser.parse_args()
+    checkpoint = default_checkpoint_resolver(args.checkpoint)
+    native = preset_calibration("kitti-like")
+    size = (round(native.height * 0.5), round(native.width * 0.5))
+    rows = {}
+    for seed in (int(s) for s in args.seeds.split(",")):
+        sequence = cached_synthetic_sequence(args.cache_dir, "kitti-like", seed, args.frames, size, stops="auto",
+                                             workers=2)
+        result = LearnedEstimator(checkpoint, device="cpu").estimate(sequence)
+        rows[f"kitti-like seed {seed}"] = breakdown(sequence.ground_truth, result.trajectory)
+        print(json.dumps({f"kitti-like seed {seed}": rows[f"kitti-like seed {seed}"]}), flush=True)
+    mean_bias = np.mean([r["bias_deg_per_frame"] for r in rows.values()], axis=0).round(4).tolist()
+    print(json.dumps({"checkpoint": str(checkpoint), "mean_bias_deg_per_frame": mean_bias}))
+
+
+if __name__ == "__main__":
+    main()
