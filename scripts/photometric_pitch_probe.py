@@ -20,7 +20,7 @@ import cv2
 import numpy as np
 import torch
 
-from model.geometry import euler_to_matrix, se3_inverse
+from model.geometry import euler_to_matrix
 from model.inference import LearnedEstimator, _network_image
 from model.synthetic import make_scenario
 from model.synthetic.presets import preset_calibration
@@ -64,9 +64,8 @@ def main() -> None:
                              size=(round(native.height * 0.5), round(native.width * 0.5)))
     calib = scenario.calibration.scaled_to(width, height)
     K = torch.tensor(calib.K, dtype=torch.float32)
-    T_world_cam = scenario.ground_truth.T_world_cam
-    steps = {i: se3_inverse(T_world_cam[i]) @ T_world_cam[i + 1] for i in range(40, args.frames - 40, 8)}
-    pairs = [i for i, step in steps.items() if np.linalg.norm(step[:3, 3]) > 0.5]
+    steps = scenario.ground_truth.relative_motions()  # T_t_t1 of pair i
+    pairs = [i for i in range(40, args.frames - 40, 8) if np.linalg.norm(steps[i][:3, 3]) > 0.5]
     sources, targets, exact = [], [], []
     for i in pairs:
         first, second = scenario.render(i, with_flow=False), scenario.render(i + 1, with_flow=False)
@@ -77,7 +76,7 @@ def main() -> None:
     source, target = torch.stack(sources), torch.stack(targets)
     with torch.no_grad():
         learned = estimator._metric_depth(net, target, calib)
-    T_pairs = np.stack([steps[i] for i in pairs])
+    T_pairs = steps[pairs]
     for label, depth in (("DepthNet", learned), ("exact depth", torch.from_numpy(np.stack(exact)))):
         optimum = pitch_optimum_deg(source, target, depth, T_pairs, K, config.loss)
         print(f"{label}: {len(pairs)} pairs, pitch optimum {optimum:+.4f} deg/frame")

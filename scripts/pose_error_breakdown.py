@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from model.evaluation import evaluate
-from model.geometry import euler_to_matrix, matrix_to_euler, se3_inverse
+from model.geometry import euler_to_matrix, matrix_to_euler
 from model.inference import LearnedEstimator
 from model.synthetic.cache import cached_synthetic_sequence
 from model.synthetic.presets import preset_calibration
@@ -36,14 +36,9 @@ MOVING_M = 0.05
 YAW = 1  # ry: the camera's y axis points down, so yaw is the rotation about it
 
 
-def relative_steps(T_world_cam: np.ndarray) -> np.ndarray:
-    """Poses ``(N,4,4)`` -> steps ``T_t_t1 (N-1,4,4)``."""
-    return np.stack([se3_inverse(a) @ b for a, b in zip(T_world_cam[:-1], T_world_cam[1:])])
-
-
 def breakdown(gt: Trajectory, estimate: Trajectory) -> dict:
     """The module doc's figures for one drive (both trajectories on the same frames)."""
-    steps_true, steps_est = relative_steps(gt.T_world_cam), relative_steps(estimate.T_world_cam)
+    steps_true, steps_est = gt.relative_motions(), estimate.relative_motions()
     euler_true, euler_est = matrix_to_euler(steps_true[:, :3, :3]), matrix_to_euler(steps_est[:, :3, :3])
     length_true = np.linalg.norm(steps_true[:, :3, 3], axis=1)
     length_est = np.linalg.norm(steps_est[:, :3, 3], axis=1)
