@@ -1,13 +1,25 @@
-"""Where the photometric pose term puts its optimum in pitch, with a checkpoint's DepthNet and with exact depth.
+"""Where the photometric pose term and the rigid-flow term put their optimum in pitch (or roll).
 
-On moving pairs of a held-out kitti-like drive (every 8th pair over 0.5 m, at the checkpoint's input size), frame
-t+1 is synthesised from frame t with the true step ``T_t_t1`` turned by a pitch ``delta`` (about the camera's x
-axis, in the target frame), using the training objective's synthesis error (SSIM + L1) and either the
-checkpoint's DepthNet depth of frame t+1 or the renderer's exact depth. A parabola through the mean error over
-``delta`` in [-0.08, 0.08] deg gives the pitch the term prefers: the bias that the term teaches the pose
-network, if the network learns this term's optimum.
+On moving pairs of a held-out kitti-like drive (every 8th pair over 0.5 m, at the checkpoint's input size), the
+true step ``T_t_t1`` is turned by an angle ``delta`` about the camera's x axis (pitch) or z axis (roll), in the
+target frame, and each term is evaluated as the training objective computes it:
 
-    python scripts/photometric_pitch_probe.py --checkpoint default --seed 1
+* the photometric pose term: frame t+1 synthesised from frame t (SSIM + L1), with either the checkpoint's
+  DepthNet depth of frame t+1 or the renderer's exact depth;
+* the rigid-flow term (``LossConfig.rigid_flow``): the end-point distance between the rigid flow of frame t's
+  DepthNet depth and the checkpoint's IFG flow (``--dis-passes`` overrides its DIS pass count).
+
+``--far-disparity-px`` puts DepthNet's pixels of smaller disparity at infinity in both terms, as
+``LossConfig.far_disparity_px`` does in training.
+
+A parabola ``a * delta**2 + b * delta + c`` through each term's mean over ``delta`` in [-0.08, 0.08] deg gives
+the angle it prefers, ``-b / 2a``: the bias that the term teaches the pose network, if the network learns the
+term's optimum. The curvatures ``a`` then say where the sum ``pose + w * rigid`` puts its optimum for a
+rigid-flow weight ``w`` (printed for a few weights): a first guide to the weight, since training sums the
+pose term over four scales and both directions and couples the angle with the other five pose elements.
+
+    python scripts/photometric_pitch_probe.py --checkpoint default --seed 1 [--axis roll] [--dis-passes 2]
+        [--far-disparity-px 1.5]
 
 Renders the 800-frame drive's sampled frames (under a minute).
 """
@@ -24,28 +36,68 @@ from model.geometry import euler_to_matrix
 from model.inference import LearnedEstimator, _network_image
 from model.synthetic import make_scenario
 from model.synthetic.presets import preset_calibration
-from model.training.objective import synthesis_error
-from model.warping import warp_by_pose
+from model.losses import flow_consistency
+from model.networks.dis_flow import DISFlow
+from model.networks.framework import flow_scale_px
+from model.training.objective import FAR_FIELD_DEPTH_M, synthesis_error
+from model.warping import rigid_flow, warp_by_pose
 
 SKY_DEPTH_M = 1000.0
 """Depth given to pixels the renderer leaves without one (sky)."""
 
 
-def pitch_optimum_deg(source: torch.Tensor, target: torch.Tensor, target_depth: torch.Tensor,
-                      T_source_target: np.ndarray, K: torch.Tensor, loss_config) -> float:
-    """The pitch (deg) that minimises the mean synthesis error of ``target (P,3,H,W)`` from ``source`` with
+AXES = {"pitch": 0, "roll": 2}
+"""Euler index (x, y, z) of each probed angle."""
+DELTAS_DEG = np.linspace(-0.08, 0.08, 17)
+
+
+def _turned_steps(T_source_target: np.ndarray, axis: str, delta_deg: float) -> torch.Tensor:
+    """``T_source_target (P,4,4)``, each turned by ``delta_deg`` about ``axis`` in the target frame."""
+    angles = np.zeros(3)
+    angles[AXES[axis]] = np.radians(delta_deg)
+    turn = np.eye(4)
+    turn[:3, :3] = euler_to_matrix(angles)
+    return torch.tensor(np.stack([step @ turn for step in T_source_target]), dtype=torch.float32)
+
+
+def _parabola(values: list[float]) -> tuple[float, float]:
+    """``(curvature a, optimum deg)`` of a parabola through ``values`` over ``DELTAS_DEG``."""
+    a, b, _ = np.polyfit(DELTAS_DEG, values, 2)
+    return float(a), float(-b / (2.0 * a))
+
+
+def with_far_field(depth: torch.Tensor, fx_baseline: float, far_disparity_px: float | None) -> torch.Tensor:
+    """``depth (P,1,H,W)`` metres with pixels of disparity ``fx_baseline / depth`` below ``far_disparity_px`` put
+    at ``FAR_FIELD_DEPTH_M`` (None: unchanged)."""
+    if far_disparity_px is None:
+        return depth
+    return torch.where(fx_baseline / depth < far_disparity_px, torch.full_like(depth, FAR_FIELD_DEPTH_M), depth)
+
+
+def photometric_parabola(source: torch.Tensor, target: torch.Tensor, target_depth: torch.Tensor,
+                         T_source_target: np.ndarray, K: torch.Tensor, loss_config,
+                         axis: str) -> tuple[float, float]:
+    """Curvature and optimum (deg) of the mean synthesis error of ``target (P,3,H,W)`` from ``source`` with
     ``target_depth (P,1,H,W)`` metres, around the steps ``T_source_target (P,4,4)``; ``K (3,3)`` pixels."""
-    deltas = np.linspace(-0.08, 0.08, 17)
     errors = []
-    for delta in deltas:
-        turn = np.eye(4)
-        turn[:3, :3] = euler_to_matrix(np.array([np.radians(delta), 0.0, 0.0]))
-        T = torch.tensor(np.stack([step @ turn for step in T_source_target]), dtype=torch.float32)
+    for delta in DELTAS_DEG:
+        T = _turned_steps(T_source_target, axis, delta)
         with torch.no_grad():
             synthesised, _ = warp_by_pose(source, target_depth, T, K.expand(len(T), 3, 3))
             errors.append(float(synthesis_error(synthesised, target, source, loss_config)))
-    a, b, _ = np.polyfit(deltas, errors, 2)
-    return float(-b / (2.0 * a))
+    return _parabola(errors)
+
+
+def rigid_flow_parabola(source_depth: torch.Tensor, measured: torch.Tensor, T_source_target: np.ndarray,
+                        K: torch.Tensor, norm_px: float, axis: str) -> tuple[float, float]:
+    """Curvature and optimum (deg) of the rigid-flow term: ``source_depth (P,1,H,W)`` metres of the flow's first
+    frame, ``measured (P,2,H,W)`` pixels, steps ``T_source_target (P,4,4)``, ``K (3,3)``, ``norm_px`` pixels."""
+    distances = []
+    for delta in DELTAS_DEG:
+        T = _turned_steps(T_source_target, axis, delta)
+        rigid, valid = rigid_flow(source_depth, torch.linalg.inv(T), K.expand(len(T), 3, 3))
+        distances.append(float(flow_consistency(rigid, measured, valid, norm_px)))
+    return _parabola(distances)
 
 
 def main() -> None:
@@ -55,6 +107,10 @@ def main() -> None:
     parser.add_argument("--checkpoint", default="default")
     parser.add_argument("--seed", type=int, default=1, help="held-out kitti-like seed")
     parser.add_argument("--frames", type=int, default=800)
+    parser.add_argument("--axis", choices=sorted(AXES), default="pitch")
+    parser.add_argument("--dis-passes", type=int, default=None, help="DIS passes (default: the checkpoint's)")
+    parser.add_argument("--far-disparity-px", type=float, default=None,
+                        help="DepthNet pixels of smaller disparity (px at the network input) at infinity")
     args = parser.parse_args()
     estimator = LearnedEstimator(default_checkpoint_resolver(args.checkpoint), device="cpu", with_depth=True)
     net, config = estimator._model()
@@ -74,12 +130,30 @@ def main() -> None:
         depth = cv2.resize(second.depth_m, (width, height), interpolation=cv2.INTER_NEAREST)
         exact.append(np.where((depth > 0) & np.isfinite(depth), depth, SKY_DEPTH_M).astype(np.float32)[None])
     source, target = torch.stack(sources), torch.stack(targets)
+    ifg_config = config.model.ifg
+    ifg = DISFlow(ifg_config.dis_preset, ifg_config.dis_upsample,
+                  args.dis_passes if args.dis_passes is not None else ifg_config.dis_passes)
     with torch.no_grad():
-        learned = estimator._metric_depth(net, target, calib)
+        fx_baseline = calib.fx * calib.baseline_m
+        learned = with_far_field(estimator._metric_depth(net, target, calib), fx_baseline, args.far_disparity_px)
+        source_depth = with_far_field(estimator._metric_depth(net, source, calib), fx_baseline,
+                                      args.far_disparity_px)
+        measured = ifg(source, target)
     T_pairs = steps[pairs]
+    far = "" if args.far_disparity_px is None else f", DepthNet below {args.far_disparity_px:g} px at infinity"
+    print(f"{len(pairs)} pairs of kitti-like seed {args.seed}, {args.axis}, {ifg.passes} DIS pass(es){far}")
+    curvatures = {}
     for label, depth in (("DepthNet", learned), ("exact depth", torch.from_numpy(np.stack(exact)))):
-        optimum = pitch_optimum_deg(source, target, depth, T_pairs, K, config.loss)
-        print(f"{label}: {len(pairs)} pairs, pitch optimum {optimum:+.4f} deg/frame")
+        a, optimum = photometric_parabola(source, target, depth, T_pairs, K, config.loss, args.axis)
+        curvatures.setdefault("pose", (a, optimum))
+        print(f"photometric pose term, {label}: optimum {optimum:+.4f} deg/frame, curvature {a:.3g} /deg^2")
+    a_rigid, rigid_optimum = rigid_flow_parabola(source_depth, measured, T_pairs, K, flow_scale_px(config.model),
+                                                 args.axis)
+    print(f"rigid-flow term, DepthNet depth: optimum {rigid_optimum:+.4f} deg/frame, curvature {a_rigid:.3g} /deg^2")
+    a_pose, pose_optimum = curvatures["pose"]
+    for weight in sorted({0.2, 0.5, 1.0, 2.0, 5.0, config.loss.rigid_flow}):
+        combined = (a_pose * pose_optimum + weight * a_rigid * rigid_optimum) / (a_pose + weight * a_rigid)
+        print(f"pose + {weight:g} x rigid: optimum {combined:+.4f} deg/frame")
 
 
 if __name__ == "__main__":

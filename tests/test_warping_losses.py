@@ -141,10 +141,51 @@ def test_rigid_flow_max_px_leaves_long_flows_out_of_the_term():
     short_pose = true_pose * torch.tensor([1.0, 1.0, 1.0, 0.9, 0.9, 0.9])
 
     def term(pose, max_px):
-        return float(_rigid_flow_term(disp, measured, pose, K, baseline_m, 6.4, max_px))
+        return float(_rigid_flow_term(disp, measured, pose, K, baseline_m, 6.4, LossConfig(rigid_flow_max_px=max_px)))
 
     assert term(true_pose, 3.0) < 1e-3 < term(short_pose, 3.0)
     assert term(true_pose, None) > 10 * term(true_pose, 3.0)  # all pixels: the long ones' shortfall counts
+
+
+def test_far_disparity_px_moves_far_pixels_by_the_rotation_alone():
+    """``far_disparity_px``: pixels of smaller disparity go to the far field in the pose warps, without a gradient
+    to their disparity; the others keep their depth. A forward step then leaves the far pixels in place (no
+    rigid flow: the rotation is zero), where at their own depth they would move."""
+    from model.geometry_torch import matrix_to_pose_vector
+    from model.training.objective import FAR_FIELD_DEPTH_M, _rigid_flow_term, _warp_depth
+
+    baseline_m = torch.tensor([0.5])
+    disp_px = K[0, 0, 0] * baseline_m / _depth(D0)
+    threshold_px = float(disp_px.median())
+    disp = (disp_px / CALIB.width).requires_grad_(True)
+    depth = _warp_depth(disp, K[:, 0, 0], baseline_m, threshold_px / CALIB.width)
+    far = disp_px < threshold_px
+    assert 0.2 < float(far.float().mean()) < 0.8
+    assert bool((depth[far] == FAR_FIELD_DEPTH_M).all())
+    torch.testing.assert_close(depth[~far], _depth(D0)[~far], rtol=1e-4, atol=0)
+    depth.sum().backward()
+    assert bool((disp.grad[far] == 0).all()) and bool((disp.grad[~far] != 0).all())
+
+    forward = matrix_to_pose_vector(torch.from_numpy(ps.pose(tz=0.6)).float()[None])
+    no_flow = torch.zeros(1, 2, *D0.shape)
+
+    def term(far_disparity_px):
+        return float(_rigid_flow_term(disp.detach(), no_flow, forward, K, baseline_m, 6.4,
+                                      LossConfig(far_disparity_px=far_disparity_px)))
+
+    assert term(float(disp_px.max()) + 1.0) < 1e-3 < term(None)
+
+    from model.training.objective import _pose_synthesis
+
+    def synthesis_error_of_the_step(far_disparity_px):  # frame 0 from frame 1 with frame 0's depth
+        T_1_0 = torch.from_numpy(se3_inverse(T_0_1)).float()[None]
+        return float(_pose_synthesis([_t(I1)], [_t(I0)], [disp.detach()], T_1_0, K, baseline_m,
+                                     LossConfig(far_disparity_px=far_disparity_px)))
+
+    unwarped = float(photometric_error(_t(I1), _t(I0)).mean())
+    assert synthesis_error_of_the_step(None) < 0.5 * unwarped  # the true step with the true depth
+    all_far = synthesis_error_of_the_step(float(disp_px.max()) + 1.0)  # the step's rotation alone
+    assert all_far > 2 * synthesis_error_of_the_step(None)
 
 
 def test_in_view_pose_synthesis_does_not_favour_short_translations():

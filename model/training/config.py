@@ -159,6 +159,14 @@ class LossConfig(_Config):
             gradient). Otherwise the pixels that leave the image are sampled from its border, and their error
             favours short translations: with the true poses and the kitti-like default's depth, the backward
             pairs' gradient at the true scale points to a 2.4 % shorter translation, 0.9 % with the mask.
+        far_disparity_px: pixels whose DepthNet disparity is below this many pixels (at the network input) move
+            by the rotation alone in the pose syntheses and the rigid-flow term, as if at infinity (None: every
+            pixel at its DepthNet depth; beyond the paper). DepthNet cannot read depth from sub-pixel disparity:
+            the kitti-like default's DepthNet puts the sky at about 130 m (0.8 px at 96x320) and pixels beyond
+            40 m at 0.81 of their depth. With that depth, a metre of forward motion moves the top of the image
+            up, and the photometric pose term makes up for it by pitching up: its optimum is +0.017 deg/frame
+            (+0.002 with exact depth), the pitch bias the default learned. With 1.5 px (67 m at 96x320), +0.005
+            (``python scripts/photometric_pitch_probe.py --checkpoint default --seed 1 --far-disparity-px 1.5``).
         tape_detach_inputs: TAPE's DF-Groups (DepthNet's disparities and the final flow) and the depth of its
             pose synthesis carry no gradient, so TAPE's terms (``L_pc``, its synthesis, its rigid-flow term)
             train TAPE and, through ``L_pc``, F2FPE's pose (its encoder and pose estimator), but never DepthNet
@@ -181,6 +189,7 @@ class LossConfig(_Config):
     rigid_flow_tape: bool = False
     rigid_flow_max_px: float | None = Field(None, gt=0.0)
     pose_in_view_only: bool = False
+    far_disparity_px: float | None = Field(None, gt=0.0)
     tape_detach_inputs: bool = False
 
     def pose_consistency_weight(self, ablation: str) -> float:

@@ -98,6 +98,27 @@ def image_pyramid(images: torch.Tensor, num_scales: int) -> list[torch.Tensor]:
     return pyramid
 
 
+FAR_FIELD_DEPTH_M = 1e5
+"""Depth given to far-field pixels (``LossConfig.far_disparity_px``): a metre of camera motion moves them by
+about 1e-5 of the focal length, so they move by the rotation alone."""
+
+
+def _warp_depth(disp: torch.Tensor, fx: torch.Tensor, baseline_m: torch.Tensor,
+                far_disp: float | None) -> torch.Tensor:
+    """Metric depth ``(P,1,h,w)`` of width-normalised disparity ``disp (P,1,h,w)`` (``fx (P,)`` pixels at this
+    scale, ``baseline_m (P,)``) for the pose warps: pixels whose disparity is below ``far_disp`` (width-normalised;
+    None: none) are put at ``FAR_FIELD_DEPTH_M``, and carry no gradient to ``disp``."""
+    depth = disparity_to_depth(disp, fx, baseline_m, disp.shape[-1])
+    if far_disp is None:
+        return depth
+    return torch.where(disp.detach() < far_disp, torch.full_like(depth, FAR_FIELD_DEPTH_M), depth)
+
+
+def _far_disparity(cfg: LossConfig, width: int) -> float | None:
+    """``LossConfig.far_disparity_px`` as a width-normalised disparity for a ``width``-pixel network input."""
+    return None if cfg.far_disparity_px is None else cfg.far_disparity_px / width
+
+
 def _pose_synthesis(sources: list[torch.Tensor], targets: list[torch.Tensor], target_disps: list[torch.Tensor],
                     T_source_target: torch.Tensor, K: torch.Tensor, baseline_m: torch.Tensor,
                     cfg: LossConfig) -> torch.Tensor:
@@ -107,9 +128,10 @@ def _pose_synthesis(sources: list[torch.Tensor], targets: list[torch.Tensor], ta
     target's left disparity ``(P,1,H/2^s,W/2^s)`` per scale; ``T_source_target (P,4,4)``; ``K`` at scale 0.
     """
     total = 0.0
+    far_disp = _far_disparity(cfg, sources[0].shape[-1])
     for s, (source, target, disp) in enumerate(zip(sources, targets, target_disps)):
         K_s = scale_intrinsics(K, 0.5**s)
-        depth = disparity_to_depth(disp, K_s[:, 0, 0], baseline_m, disp.shape[-1])
+        depth = _warp_depth(disp, K_s[:, 0, 0], baseline_m, far_disp)
         synthesised, valid = warp_by_pose(source, depth, T_source_target, K_s)
         total = total + synthesis_error(synthesised, target, source, cfg, valid if cfg.pose_in_view_only else None)
     return total / len(target_disps)
@@ -126,18 +148,19 @@ def _flow_synthesis(flows: list[torch.Tensor], img0: list[torch.Tensor], img1: l
 
 
 def _rigid_flow_term(first_disp: torch.Tensor, measured: torch.Tensor, pose: torch.Tensor, K: torch.Tensor,
-                     baseline_m: torch.Tensor, norm_px: float, max_px: float | None) -> torch.Tensor:
+                     baseline_m: torch.Tensor, norm_px: float, cfg: LossConfig) -> torch.Tensor:
     """``LossConfig.rigid_flow``'s term for ``R`` directed pairs.
 
     ``first_disp (R,1,H,W)`` scale-0 disparity of each pair's first frame (detached here); ``measured
     (R,2,H,W)`` each pair's flow ``F_{first->second}``; ``pose (R,6)`` each pair's ``T_first_second``;
-    ``K (R,3,3)``, ``baseline_m (R,)``; ``max_px``: pixels whose rigid flow is longer are left out (None: none).
+    ``K (R,3,3)``, ``baseline_m (R,)``; ``cfg.rigid_flow_max_px``: pixels whose rigid flow is longer are left out
+    (None: none); ``cfg.far_disparity_px``: far-field pixels move by the rotation alone.
     """
     first_disp = first_disp.detach()
-    depth = disparity_to_depth(first_disp, K[:, 0, 0], baseline_m, first_disp.shape[-1])
+    depth = _warp_depth(first_disp, K[:, 0, 0], baseline_m, _far_disparity(cfg, first_disp.shape[-1]))
     rigid, valid = rigid_flow(depth, se3_inverse(pose_vector_to_matrix(pose)), K)
-    if max_px is not None:
-        valid = valid * (rigid.detach().norm(dim=1, keepdim=True) <= max_px).to(valid.dtype)
+    if cfg.rigid_flow_max_px is not None:
+        valid = valid * (rigid.detach().norm(dim=1, keepdim=True) <= cfg.rigid_flow_max_px).to(valid.dtype)
     return flow_consistency(rigid, measured, valid, norm_px)
 
 
@@ -211,7 +234,7 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
             total = total + terms["flow"]
         if cfg.rigid_flow > 0.0 and out.initial_flow is not None:
             terms["rigid_flow"] = _rigid_flow_term(first_disp[:run], out.initial_flow.detach(), out.pose[:run].float(),
-                                                   K_pairs[:run], base_pairs[:run], norm_px, cfg.rigid_flow_max_px)
+                                                   K_pairs[:run], base_pairs[:run], norm_px, cfg)
             total = total + cfg.rigid_flow * terms["rigid_flow"]
         if out.initial_flow is not None and out.initial_flow.requires_grad:
             terms["initial_flow"] = _flow_synthesis([out.initial_flow], flow_targets, flow_sources, cfg)
@@ -230,7 +253,7 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
             if cfg.rigid_flow > 0.0 and cfg.rigid_flow_tape and out.initial_flow is not None:
                 terms["tape_rigid_flow"] = _rigid_flow_term(first_disp[:fwd], out.initial_flow[:fwd].detach(),
                                                             tape_poses.flatten(0, 1), K_pairs[:fwd],
-                                                            base_pairs[:fwd], norm_px, cfg.rigid_flow_max_px)
+                                                            base_pairs[:fwd], norm_px, cfg)
                 total = total + cfg.rigid_flow * terms["tape_rigid_flow"]
             if cfg.tape_synthesis:
                 T_tape = pose_vector_to_matrix(tape_poses.flatten(0, 1))

@@ -56,6 +56,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                                                                "out of the rigid-flow term"),
         pose_in_view_only: Optional[bool] = typer.Option(None, "--pose-in-view-only/--pose-all-pixels",
                                                          help="pose syntheses over in-view pixels only"),
+        far_disparity_px: Optional[float] = typer.Option(
+            None, "--far-disparity-px",
+            help="pixels with a smaller DepthNet disparity move by the rotation alone in the pose terms"),
         tape_detach_inputs: Optional[bool] = typer.Option(
             None, "--tape-detach-inputs/--tape-trains-inputs",
             help="TAPE's DF-Groups carry no gradient into DepthNet and F2FPE (default: the preset's)"),
@@ -82,7 +85,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 cfg = _with_options(cfg, "model", ifg={**cfg.model.ifg.model_dump(), "dis_passes": dis_passes})
             cfg = _with_options(cfg, "loss", pose_consistency=pose_consistency, rigid_flow=rigid_flow,
                                 rigid_flow_max_px=rigid_flow_max_px, pose_in_view_only=pose_in_view_only,
-                                tape_detach_inputs=tape_detach_inputs)
+                                far_disparity_px=far_disparity_px, tape_detach_inputs=tape_detach_inputs)
             if seed is not None:
                 cfg = cfg.model_copy(update={"seed": seed})
             sequences = open_training_sequences(data, sequence_id, work_dir=out / "extract")

@@ -1,0 +1,134 @@
+"""The pose each pair's photometric pose term prefers, in all six degrees of freedom, on direct and mirrored pairs.
+
+On moving pairs of a held-out kitti-like drive (every 8th pair over 0.5 m, at the checkpoint's input size), frame
+t+1 is synthesised from frame t as the training objective's scale-0 pose term does (SSIM + L1), with the
+checkpoint's DepthNet depth of frame t+1 or the renderer's exact depth. Starting from the true step, L-BFGS moves
+each pair's pose to the term's minimum; the mean offset (Euler angles about x, y, z, i.e. pitch, yaw, roll, in
+deg/frame, and translation in m/frame) is the bias the term teaches the pose network.
+
+The same is done on the mirrored pairs (``model.mirror``: flipped images, the flipped right camera as the left
+one, ``cx' = W - 1 - cx``), as half the ``cpu`` preset's training windows are. A network that cannot tell the
+two kinds apart learns their mean offset; one that can learns each. The printed mean is therefore the bias a
+mirrored-window network keeps whatever the scene: yaw, roll and x translation biases that come from the
+scene's layout cancel in it, those that come from the rig do not.
+
+    python scripts/pose_term_optimum.py --checkpoint default --seed 1 [--far-disparity-px 1.5] [--exact-depth]
+
+About a minute per variant on 2 cores after rendering the sampled frames (under a minute).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import torch
+
+from model.geometry_torch import matrix_to_euler, pose_vector_to_matrix
+from model.inference import LearnedEstimator, _network_image
+from model.losses import photometric_error
+from model.mirror import MIRROR_X, mirrored_intrinsics
+from model.synthetic import make_scenario
+from model.synthetic.presets import preset_calibration
+
+from photometric_pitch_probe import SKY_DEPTH_M, with_far_field
+
+PERTURBATION_UNITS = torch.tensor([1e-3] * 3 + [1e-2] * 3)
+"""Optimiser units of the pose offset: mrad for the angles, cm for the translation (similar curvatures)."""
+
+
+def term_optimum(source: torch.Tensor, target: torch.Tensor, target_depth: torch.Tensor,
+                 T_source_target: torch.Tensor, K: torch.Tensor, alpha: float) -> torch.Tensor:
+    """Each pair's offset ``(P,6)`` (Euler x, y, z rad; translation m) from ``T_source_target (P,4,4)`` to the
+    minimum of the synthesis error of ``target (P,3,H,W)`` from ``source`` with ``target_depth (P,1,H,W)`` m."""
+    from model.warping import warp_by_pose
+
+    offset = torch.zeros(len(source), 6, requires_grad=True)
+    optimiser = torch.optim.LBFGS([offset], lr=0.5, max_iter=60, line_search_fn="strong_wolfe")
+    K = K.expand(len(source), 3, 3)
+
+    def closure() -> torch.Tensor:
+        optimiser.zero_grad()
+        T = T_source_target @ pose_vector_to_matrix(offset * PERTURBATION_UNITS)
+        synthesised, _ = warp_by_pose(source, target_depth, T, K)
+        loss = photometric_error(synthesised, target, alpha).mean(dim=(1, 2, 3)).sum()  # pairs independent
+        loss.backward()
+        return loss
+
+    for _ in range(3):
+        optimiser.step(closure)
+    T_offset = pose_vector_to_matrix(offset.detach() * PERTURBATION_UNITS)
+    return torch.cat([matrix_to_euler(T_offset[:, :3, :3]), T_offset[:, :3, 3]], dim=1)
+
+
+def _mirrored_left_motion(T_left: np.ndarray, baseline_m: float) -> np.ndarray:
+    """``T_t_t1 (P,4,4)`` of the mirrored rig's left camera (the flipped right camera) from the left camera's."""
+    T_left_right = np.eye(4)
+    T_left_right[0, 3] = baseline_m
+    T_right = np.linalg.inv(T_left_right) @ T_left @ T_left_right
+    return MIRROR_X @ T_right @ MIRROR_X
+
+
+def _exact(depth_m: np.ndarray, width: int, height: int) -> np.ndarray:
+    import cv2
+
+    depth = cv2.resize(depth_m, (width, height), interpolation=cv2.INTER_NEAREST)
+    return np.where((depth > 0) & np.isfinite(depth), depth, SKY_DEPTH_M).astype(np.float32)[None]
+
+
+def main() -> None:
+    from services.worker.pipeline import default_checkpoint_resolver
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--checkpoint", default="default")
+    parser.add_argument("--seed", type=int, default=1, help="held-out kitti-like seed")
+    parser.add_argument("--frames", type=int, default=800)
+    parser.add_argument("--far-disparity-px", type=float, default=None,
+                        help="DepthNet pixels of smaller disparity (px at the network input) at infinity")
+    parser.add_argument("--exact-depth", action="store_true", help="the renderer's depth instead of DepthNet's")
+    args = parser.parse_args()
+    estimator = LearnedEstimator(default_checkpoint_resolver(args.checkpoint), device="cpu", with_depth=True)
+    net, config = estimator._model()
+    height, width = config.model.height, config.model.width
+    native = preset_calibration("kitti-like")
+    scenario = make_scenario("kitti-like", args.frames, args.seed, stops="auto",
+                             size=(round(native.height * 0.5), round(native.width * 0.5)))
+    calib = scenario.calibration.scaled_to(width, height)
+    steps = scenario.ground_truth.relative_motions()  # T_t_t1 of pair i
+    pairs = [i for i in range(40, args.frames - 40, 8) if np.linalg.norm(steps[i][:3, 3]) > 0.5]
+    views = {"direct": ([], [], []), "mirrored": ([], [], [])}
+    for i in pairs:
+        first, second = scenario.render(i, with_flow=False), scenario.render(i + 1, with_flow=False)
+        for kind, (a, b, depth) in (("direct", (first.left, second.left, second.depth_m)),
+                                    ("mirrored", (first.right[:, ::-1], second.right[:, ::-1],
+                                                  second.right_depth_m[:, ::-1]))):
+            views[kind][0].append(_network_image(np.ascontiguousarray(a), width, height))
+            views[kind][1].append(_network_image(np.ascontiguousarray(b), width, height))
+            views[kind][2].append(_exact(np.ascontiguousarray(depth), width, height))
+    motions = {"direct": steps[pairs], "mirrored": _mirrored_left_motion(steps[pairs], calib.baseline_m)}
+    intrinsics = {"direct": calib.K, "mirrored": mirrored_intrinsics(calib.K, width)}
+    depth_label = "exact depth" if args.exact_depth else "DepthNet depth"
+    if args.far_disparity_px is not None and not args.exact_depth:
+        depth_label += f", below {args.far_disparity_px:g} px at infinity"
+    print(f"{len(pairs)} pairs of kitti-like seed {args.seed}, {depth_label}; "
+          "mean offset: pitch, yaw, roll (deg/frame), x, y, z (m/frame)")
+    offsets = {}
+    for kind, (sources, targets, exact) in views.items():
+        source, target = torch.stack(sources), torch.stack(targets)
+        if args.exact_depth:
+            depth = torch.from_numpy(np.stack(exact))
+        else:
+            with torch.no_grad():
+                depth = estimator._metric_depth(net, target, calib)
+            depth = with_far_field(depth, calib.fx * calib.baseline_m, args.far_disparity_px)
+        K = torch.tensor(intrinsics[kind], dtype=torch.float32)
+        T = torch.tensor(motions[kind], dtype=torch.float32)
+        offset = term_optimum(source, target, depth, T, K, config.loss.alpha).mean(dim=0).numpy()
+        offsets[kind] = np.concatenate([np.degrees(offset[:3]), offset[3:]])
+        print(f"{kind:>9}: " + " ".join(f"{v:+.4f}" for v in offsets[kind]))
+    mean = (offsets["direct"] + offsets["mirrored"]) / 2
+    print("     mean: " + " ".join(f"{v:+.4f}" for v in mean))
+
+
+if __name__ == "__main__":
+    main()
