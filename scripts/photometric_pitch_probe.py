@@ -34,11 +34,11 @@ import torch
 
 from model.geometry import euler_to_matrix
 from model.inference import LearnedEstimator, _network_image
-from model.synthetic import make_scenario
-from model.synthetic.presets import preset_calibration
 from model.losses import flow_consistency
 from model.networks.dis_flow import DISFlow
 from model.networks.framework import flow_scale_px
+from model.synthetic import make_scenario
+from model.synthetic.presets import preset_calibration
 from model.training.objective import FAR_FIELD_DEPTH_M, synthesis_error
 from model.warping import rigid_flow, warp_by_pose
 
@@ -100,9 +100,24 @@ def rigid_flow_parabola(source_depth: torch.Tensor, measured: torch.Tensor, T_so
     return _parabola(distances)
 
 
-def main() -> None:
+def probe_drive(checkpoint: str, seed: int, frames: int):
+    """The probes' setup: ``(estimator, scenario, calibration at the network size, steps T_t_t1 (N-1,4,4),
+    pairs)`` for a checkpoint (path or ``default``) and a held-out kitti-like drive rendered at half size;
+    ``pairs``: every 8th pair index over 0.5 m, away from the drive's first and last 40 frames."""
     from services.worker.pipeline import default_checkpoint_resolver
 
+    estimator = LearnedEstimator(default_checkpoint_resolver(checkpoint), device="cpu", with_depth=True)
+    _, config = estimator._model()
+    native = preset_calibration("kitti-like")
+    scenario = make_scenario("kitti-like", frames, seed, stops="auto",
+                             size=(round(native.height * 0.5), round(native.width * 0.5)))
+    calib = scenario.calibration.scaled_to(config.model.width, config.model.height)
+    steps = scenario.ground_truth.relative_motions()  # T_t_t1 of pair i
+    pairs = [i for i in range(40, frames - 40, 8) if np.linalg.norm(steps[i][:3, 3]) > 0.5]
+    return estimator, scenario, calib, steps, pairs
+
+
+def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", default="default")
     parser.add_argument("--seed", type=int, default=1, help="held-out kitti-like seed")
@@ -112,16 +127,10 @@ def main() -> None:
     parser.add_argument("--far-disparity-px", type=float, default=None,
                         help="DepthNet pixels of smaller disparity (px at the network input) at infinity")
     args = parser.parse_args()
-    estimator = LearnedEstimator(default_checkpoint_resolver(args.checkpoint), device="cpu", with_depth=True)
+    estimator, scenario, calib, steps, pairs = probe_drive(args.checkpoint, args.seed, args.frames)
     net, config = estimator._model()
     height, width = config.model.height, config.model.width
-    native = preset_calibration("kitti-like")
-    scenario = make_scenario("kitti-like", args.frames, args.seed, stops="auto",
-                             size=(round(native.height * 0.5), round(native.width * 0.5)))
-    calib = scenario.calibration.scaled_to(width, height)
     K = torch.tensor(calib.K, dtype=torch.float32)
-    steps = scenario.ground_truth.relative_motions()  # T_t_t1 of pair i
-    pairs = [i for i in range(40, args.frames - 40, 8) if np.linalg.norm(steps[i][:3, 3]) > 0.5]
     sources, targets, exact = [], [], []
     for i in pairs:
         first, second = scenario.render(i, with_flow=False), scenario.render(i + 1, with_flow=False)

@@ -25,13 +25,11 @@ import numpy as np
 import torch
 
 from model.geometry_torch import matrix_to_euler, pose_vector_to_matrix
-from model.inference import LearnedEstimator, _network_image
+from model.inference import _network_image
 from model.losses import photometric_error
 from model.mirror import MIRROR_X, mirrored_intrinsics
-from model.synthetic import make_scenario
-from model.synthetic.presets import preset_calibration
 
-from photometric_pitch_probe import SKY_DEPTH_M, with_far_field
+from photometric_pitch_probe import SKY_DEPTH_M, probe_drive, with_far_field
 
 PERTURBATION_UNITS = torch.tensor([1e-3] * 3 + [1e-2] * 3)
 """Optimiser units of the pose offset: mrad for the angles, cm for the translation (similar curvatures)."""
@@ -77,8 +75,6 @@ def _exact(depth_m: np.ndarray, width: int, height: int) -> np.ndarray:
 
 
 def main() -> None:
-    from services.worker.pipeline import default_checkpoint_resolver
-
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--checkpoint", default="default")
     parser.add_argument("--seed", type=int, default=1, help="held-out kitti-like seed")
@@ -87,15 +83,9 @@ def main() -> None:
                         help="DepthNet pixels of smaller disparity (px at the network input) at infinity")
     parser.add_argument("--exact-depth", action="store_true", help="the renderer's depth instead of DepthNet's")
     args = parser.parse_args()
-    estimator = LearnedEstimator(default_checkpoint_resolver(args.checkpoint), device="cpu", with_depth=True)
+    estimator, scenario, calib, steps, pairs = probe_drive(args.checkpoint, args.seed, args.frames)
     net, config = estimator._model()
     height, width = config.model.height, config.model.width
-    native = preset_calibration("kitti-like")
-    scenario = make_scenario("kitti-like", args.frames, args.seed, stops="auto",
-                             size=(round(native.height * 0.5), round(native.width * 0.5)))
-    calib = scenario.calibration.scaled_to(width, height)
-    steps = scenario.ground_truth.relative_motions()  # T_t_t1 of pair i
-    pairs = [i for i in range(40, args.frames - 40, 8) if np.linalg.norm(steps[i][:3, 3]) > 0.5]
     views = {"direct": ([], [], []), "mirrored": ([], [], [])}
     for i in pairs:
         first, second = scenario.render(i, with_flow=False), scenario.render(i + 1, with_flow=False)
