@@ -31,6 +31,14 @@ def mirrored_intrinsics(K: np.ndarray, width: int) -> np.ndarray:
     return K_mirrored
 
 
+def mirrored_motion_from_left(T_left: np.ndarray, baseline_m: float) -> np.ndarray:
+    """The mirrored rig's left-camera motion ``(...,4,4)`` from the left camera's ``T_t_t1 (...,4,4)``: the inverse
+    of :func:`left_motion_from_mirrored` (what a mirrored training window's pose is)."""
+    T_left_right = make_transform(np.eye(3), np.array([baseline_m, 0.0, 0.0]))
+    T_right = se3_inverse(T_left_right) @ np.asarray(T_left, dtype=np.float64) @ T_left_right
+    return MIRROR_X @ T_right @ MIRROR_X
+
+
 def left_motion_from_mirrored(T_mirrored: np.ndarray, baseline_m: float) -> np.ndarray:
     """The left camera's ``T_t_t1 (...,4,4)`` from the mirrored rig's left-camera motion ``(...,4,4)``.
 

@@ -78,7 +78,8 @@ def main() -> None:
         view = nxt
     gt = scenario.ground_truth
     report = evaluate(gt, Trajectory.from_relative(np.stack(steps), gt.timestamps_s, np.arange(frames)))
-    print(f"{args.preset} seed {args.seed}, DIS {args.dis_preset} x{args.upsample}, {args.passes} pass(es) at {width}x{height}: "
+    print(f"{args.preset} seed {args.seed}, DIS {args.dis_preset} x{args.upsample}, {args.passes} pass(es) "
+          f"at {width}x{height}: "
           f"t_err {report.t_err_pct:.2f} %, r_err {report.r_err_deg_per_100m:.2f} deg/100m")
 
 

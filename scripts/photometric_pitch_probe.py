@@ -39,7 +39,7 @@ from model.networks.dis_flow import DISFlow
 from model.networks.framework import flow_scale_px
 from model.synthetic import make_scenario
 from model.synthetic.presets import preset_calibration
-from model.training.objective import FAR_FIELD_DEPTH_M, synthesis_error
+from model.training.objective import synthesis_error, with_far_field
 from model.warping import rigid_flow, warp_by_pose
 
 SKY_DEPTH_M = 1000.0
@@ -66,12 +66,10 @@ def _parabola(values: list[float]) -> tuple[float, float]:
     return float(a), float(-b / (2.0 * a))
 
 
-def with_far_field(depth: torch.Tensor, fx_baseline: float, far_disparity_px: float | None) -> torch.Tensor:
-    """``depth (P,1,H,W)`` metres with pixels of disparity ``fx_baseline / depth`` below ``far_disparity_px`` put
-    at ``FAR_FIELD_DEPTH_M`` (None: unchanged)."""
-    if far_disparity_px is None:
-        return depth
-    return torch.where(fx_baseline / depth < far_disparity_px, torch.full_like(depth, FAR_FIELD_DEPTH_M), depth)
+def far_field_metric_depth(depth: torch.Tensor, fx_baseline: float, far_disparity_px: float | None) -> torch.Tensor:
+    """``depth (P,1,H,W)`` metres with the pixels of disparity ``fx_baseline / depth`` (px) below
+    ``far_disparity_px`` in the far field, as training puts them (None: unchanged)."""
+    return with_far_field(depth, fx_baseline / depth, far_disparity_px)
 
 
 def photometric_parabola(source: torch.Tensor, target: torch.Tensor, target_depth: torch.Tensor,
@@ -144,9 +142,9 @@ def main() -> None:
                   args.dis_passes if args.dis_passes is not None else ifg_config.dis_passes)
     with torch.no_grad():
         fx_baseline = calib.fx * calib.baseline_m
-        learned = with_far_field(estimator._metric_depth(net, target, calib), fx_baseline, args.far_disparity_px)
-        source_depth = with_far_field(estimator._metric_depth(net, source, calib), fx_baseline,
-                                      args.far_disparity_px)
+        learned, source_depth = (
+            far_field_metric_depth(estimator._metric_depth(net, images, calib), fx_baseline, args.far_disparity_px)
+            for images in (target, source))
         measured = ifg(source, target)
     T_pairs = steps[pairs]
     far = "" if args.far_disparity_px is None else f", DepthNet below {args.far_disparity_px:g} px at infinity"

@@ -27,9 +27,10 @@ import torch
 from model.geometry_torch import matrix_to_euler, pose_vector_to_matrix
 from model.inference import _network_image
 from model.losses import photometric_error
-from model.mirror import MIRROR_X, mirrored_intrinsics
+from model.mirror import mirrored_intrinsics, mirrored_motion_from_left
+from model.warping import warp_by_pose
 
-from photometric_pitch_probe import SKY_DEPTH_M, probe_drive, with_far_field
+from photometric_pitch_probe import SKY_DEPTH_M, far_field_metric_depth, probe_drive
 
 PERTURBATION_UNITS = torch.tensor([1e-3] * 3 + [1e-2] * 3)
 """Optimiser units of the pose offset: mrad for the angles, cm for the translation (similar curvatures)."""
@@ -39,8 +40,6 @@ def term_optimum(source: torch.Tensor, target: torch.Tensor, target_depth: torch
                  T_source_target: torch.Tensor, K: torch.Tensor, alpha: float) -> torch.Tensor:
     """Each pair's offset ``(P,6)`` (Euler x, y, z rad; translation m) from ``T_source_target (P,4,4)`` to the
     minimum of the synthesis error of ``target (P,3,H,W)`` from ``source`` with ``target_depth (P,1,H,W)`` m."""
-    from model.warping import warp_by_pose
-
     offset = torch.zeros(len(source), 6, requires_grad=True)
     optimiser = torch.optim.LBFGS([offset], lr=0.5, max_iter=60, line_search_fn="strong_wolfe")
     K = K.expand(len(source), 3, 3)
@@ -57,14 +56,6 @@ def term_optimum(source: torch.Tensor, target: torch.Tensor, target_depth: torch
         optimiser.step(closure)
     T_offset = pose_vector_to_matrix(offset.detach() * PERTURBATION_UNITS)
     return torch.cat([matrix_to_euler(T_offset[:, :3, :3]), T_offset[:, :3, 3]], dim=1)
-
-
-def _mirrored_left_motion(T_left: np.ndarray, baseline_m: float) -> np.ndarray:
-    """``T_t_t1 (P,4,4)`` of the mirrored rig's left camera (the flipped right camera) from the left camera's."""
-    T_left_right = np.eye(4)
-    T_left_right[0, 3] = baseline_m
-    T_right = np.linalg.inv(T_left_right) @ T_left @ T_left_right
-    return MIRROR_X @ T_right @ MIRROR_X
 
 
 def _exact(depth_m: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -95,7 +86,7 @@ def main() -> None:
             views[kind][0].append(_network_image(np.ascontiguousarray(a), width, height))
             views[kind][1].append(_network_image(np.ascontiguousarray(b), width, height))
             views[kind][2].append(_exact(np.ascontiguousarray(depth), width, height))
-    motions = {"direct": steps[pairs], "mirrored": _mirrored_left_motion(steps[pairs], calib.baseline_m)}
+    motions = {"direct": steps[pairs], "mirrored": mirrored_motion_from_left(steps[pairs], calib.baseline_m)}
     intrinsics = {"direct": calib.K, "mirrored": mirrored_intrinsics(calib.K, width)}
     depth_label = "exact depth" if args.exact_depth else "DepthNet depth"
     if args.far_disparity_px is not None and not args.exact_depth:
@@ -110,7 +101,7 @@ def main() -> None:
         else:
             with torch.no_grad():
                 depth = estimator._metric_depth(net, target, calib)
-            depth = with_far_field(depth, calib.fx * calib.baseline_m, args.far_disparity_px)
+            depth = far_field_metric_depth(depth, calib.fx * calib.baseline_m, args.far_disparity_px)
         K = torch.tensor(intrinsics[kind], dtype=torch.float32)
         T = torch.tensor(motions[kind], dtype=torch.float32)
         offset = term_optimum(source, target, depth, T, K, config.loss.alpha).mean(dim=0).numpy()

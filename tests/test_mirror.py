@@ -11,7 +11,7 @@ import torch
 from model.geometry import (average_motions, axis_angle_to_matrix, make_transform, pose_vector_to_matrix,
                             se3_inverse)
 from model.inference import LearnedEstimator, load_cached
-from model.mirror import MIRROR_X, left_motion_from_mirrored, mirrored_intrinsics
+from model.mirror import MIRROR_X, left_motion_from_mirrored, mirrored_intrinsics, mirrored_motion_from_left
 from model.training.data import resize_rgb
 from tests import plane_scene as ps
 from tests.test_inference import H, W, biased_checkpoint
@@ -42,6 +42,7 @@ def test_the_mirrored_rigs_motion_maps_back_to_the_left_cameras():
         T_right = se3_inverse(T_left_right) @ T_left @ T_left_right  # the rigidly attached right camera
         seen_in_mirror = MIRROR_X @ T_right @ MIRROR_X  # the flipped right camera is the mirrored rig's left
         np.testing.assert_allclose(left_motion_from_mirrored(seen_in_mirror, baseline), T_left, atol=1e-12)
+        np.testing.assert_allclose(mirrored_motion_from_left(T_left, baseline), seen_in_mirror, atol=1e-12)
         # a turn reads as the opposite turn in the mirror, and the rig offset matters while turning
         assert not np.allclose(left_motion_from_mirrored(seen_in_mirror, -baseline), T_left, atol=1e-3)
 

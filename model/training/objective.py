@@ -103,15 +103,20 @@ FAR_FIELD_DEPTH_M = 1e5
 about 1e-5 of the focal length, so they move by the rotation alone."""
 
 
+def with_far_field(depth: torch.Tensor, disparity: torch.Tensor, far_disparity: float | None) -> torch.Tensor:
+    """``depth (P,1,h,w)`` metres with the pixels whose ``disparity`` (same shape and any unit) is below
+    ``far_disparity`` (same unit; None: none) put at ``FAR_FIELD_DEPTH_M``; those pixels carry no gradient."""
+    if far_disparity is None:
+        return depth
+    return torch.where(disparity.detach() < far_disparity, torch.full_like(depth, FAR_FIELD_DEPTH_M), depth)
+
+
 def _warp_depth(disp: torch.Tensor, fx: torch.Tensor, baseline_m: torch.Tensor,
                 far_disp: float | None) -> torch.Tensor:
     """Metric depth ``(P,1,h,w)`` of width-normalised disparity ``disp (P,1,h,w)`` (``fx (P,)`` pixels at this
-    scale, ``baseline_m (P,)``) for the pose warps: pixels whose disparity is below ``far_disp`` (width-normalised;
-    None: none) are put at ``FAR_FIELD_DEPTH_M``, and carry no gradient to ``disp``."""
-    depth = disparity_to_depth(disp, fx, baseline_m, disp.shape[-1])
-    if far_disp is None:
-        return depth
-    return torch.where(disp.detach() < far_disp, torch.full_like(depth, FAR_FIELD_DEPTH_M), depth)
+    scale, ``baseline_m (P,)``) for the pose warps, with the pixels below ``far_disp`` (width-normalised; None:
+    none) in the far field (:func:`with_far_field`)."""
+    return with_far_field(disparity_to_depth(disp, fx, baseline_m, disp.shape[-1]), disp, far_disp)
 
 
 def _far_disparity(cfg: LossConfig, width: int) -> float | None:
