@@ -233,17 +233,18 @@ def test_train_cli_on_a_folder_sequence(tmp_path):
     runner = CliRunner()
     result = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--steps", "1",
                                          "--out", str(out), "--seed", "3", "--ablation", "baseline+ifg",
-                                         "--l-rigid", "0.3", "--rigid-max-px", "12", "--pose-in-view-only",
-                                         "--size", "64x160", "--dis-passes", "2", "--far-disparity-px", "1.5", "-q"])
+                                         "--l-rigid", "0.3", "--rigid-max-px", "12", "--pose-all-pixels",
+                                         "--size", "64x160", "--dis-passes", "1", "--far-disparity-px", "0", "-q"])
     assert result.exit_code == 0, result.output
     assert (out / "last.ckpt").is_file() and (out / "config.json").is_file()
     config = TrainConfig.from_json((out / "config.json").read_text())
     assert (config.preset, config.seed, config.model.ablation, config.steps) == ("cpu", 3, "baseline+ifg", 1)
-    assert (config.loss.rigid_flow, config.loss.rigid_flow_max_px, config.loss.pose_in_view_only) == (0.3, 12.0, True)
-    assert (config.model.height, config.model.width, config.model.ifg.dis_passes) == (64, 160, 2)
-    assert config.loss.far_disparity_px == 1.5
+    # the options turn the cpu preset's in-view masking, far field and second DIS pass off
+    assert (config.loss.rigid_flow, config.loss.rigid_flow_max_px, config.loss.pose_in_view_only) == (0.3, 12.0, False)
+    assert (config.model.height, config.model.width, config.model.ifg.dis_passes) == (64, 160, 1)
+    assert config.loss.far_disparity_px is None and preset("cpu").loss.far_disparity_px == 1.5
     not_positive = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data),
-                                               "--far-disparity-px", "0", "--out", str(tmp_path / "far"), "-q"])
+                                               "--far-disparity-px", "-1", "--out", str(tmp_path / "far"), "-q"])
     assert not_positive.exit_code == 2 and "far_disparity_px" in not_positive.output, not_positive.output
     too_many = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--dis-passes", "5",
                                            "--out", str(tmp_path / "passes"), "-q"])

@@ -280,11 +280,12 @@ def preset(name: str) -> TrainConfig:
     Adam (0.9, 0.999) at 2e-4 halved every 1/5 of the iterations (~40 KITTI epochs).
 
     ``cpu``: 96x320 input, ResNet-18 DepthNet at a quarter width, DIS IFG (no weights; the ``medium`` preset
-    on 2x upsampled images, see :mod:`model.networks.dis_flow`), narrow F2FPE with intrinsics channels, a
-    ResNet-18 TAPE at a quarter width with d_model 128; the rigid-flow term at 0.2 on both pose estimators
-    and mirrored windows half the time (both beyond the paper, see :class:`LossConfig` and
-    :class:`DataConfig`); 1600 steps (400 DepthNet-only
-    at ~1 step/s, 1200 full at ~0.4 step/s on 2 cores: about an hour).
+    on 2x upsampled images, two passes, see :mod:`model.networks.dis_flow`), narrow F2FPE with intrinsics
+    channels, a ResNet-18 TAPE at a quarter width with d_model 128. Beyond the paper (see :class:`LossConfig`
+    and :class:`DataConfig`): the rigid-flow term at 0.2 on both pose estimators, pose syntheses over the
+    pixels that stay in view, the far field (below 1.5 px of disparity) warped by the rotation alone, and
+    mirrored windows half the time. 1600 steps (400 DepthNet-only at ~1.8 step/s, 1200 full at ~0.6 step/s
+    on 2 cores: about 40 minutes).
     """
     if name == "paper":
         return TrainConfig(preset="paper")
@@ -294,14 +295,14 @@ def preset(name: str) -> TrainConfig:
             model=ModelConfig(
                 height=96, width=320,
                 depth=DepthNetConfig(encoder_depth=18, encoder_width=16, decoder_widths=(8, 16, 32, 64, 128)),
-                ifg=IFGConfig(kind="dis", trainable=False, dis_preset="medium", dis_upsample=2),
+                ifg=IFGConfig(kind="dis", trainable=False, dis_preset="medium", dis_upsample=2, dis_passes=2),
                 pose=PoseNetConfig(encoder_widths=(16, 32, 64, 96, 128, 128, 128),
                                    ffg_widths=(128, 128, 96, 64, 32, 16, 8), pool_grid=(1, 3), fc_hidden=256,
                                    intrinsics_channels=True),
                 tape_net=TAPEConfig(encoder_depth=18, encoder_width=16, d_model=128, heads=2, d_k=64, d_v=64,
                                     d_ff=256),
             ),
-            loss=LossConfig(rigid_flow=0.2, rigid_flow_tape=True),
+            loss=LossConfig(rigid_flow=0.2, rigid_flow_tape=True, pose_in_view_only=True, far_disparity_px=1.5),
             data=DataConfig(mirror_prob=0.5),
             steps=1600,
             depth_fraction=0.25,

@@ -58,7 +58,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                                                          help="pose syntheses over in-view pixels only"),
         far_disparity_px: Optional[float] = typer.Option(
             None, "--far-disparity-px",
-            help="pixels with a smaller DepthNet disparity move by the rotation alone in the pose terms"),
+            help="pixels with a smaller DepthNet disparity move by the rotation alone in the pose terms "
+                 "(0 turns it off; default: the preset's, 1.5 for cpu)"),
         tape_detach_inputs: Optional[bool] = typer.Option(
             None, "--tape-detach-inputs/--tape-trains-inputs",
             help="TAPE's DF-Groups carry no gradient into DepthNet and F2FPE (default: the preset's)"),
@@ -83,6 +84,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             cfg = _with_options(cfg, "model", ablation=ablation, tape=tape, height=height, width=width)
             if dis_passes is not None:
                 cfg = _with_options(cfg, "model", ifg={**cfg.model.ifg.model_dump(), "dis_passes": dis_passes})
+            if far_disparity_px == 0.0:  # off, as --l-rigid 0 turns its term off
+                cfg = cfg.model_copy(update={"loss": cfg.loss.model_copy(update={"far_disparity_px": None})})
+                far_disparity_px = None
             cfg = _with_options(cfg, "loss", pose_consistency=pose_consistency, rigid_flow=rigid_flow,
                                 rigid_flow_max_px=rigid_flow_max_px, pose_in_view_only=pose_in_view_only,
                                 far_disparity_px=far_disparity_px, tape_detach_inputs=tape_detach_inputs)
