@@ -10,7 +10,7 @@
 #    this training length (see the README's accuracy section), to model/assets/default.ckpt, and the TAPE
 #    run to OUT/tape.ckpt, for `tgvo bench accuracy --variant OUT/tape.ckpt`.
 #
-# On 2 CPU cores each training run takes about 35-50 minutes (see model/assets/README.md).
+# On 2 CPU cores each training run takes about 35-60 minutes (see model/assets/README.md).
 set -euo pipefail
 OUT=${1:-runs/default}
 SEEDS=$(seq 1000 1009)
