@@ -40,13 +40,17 @@ class CheckpointMismatchError(InputError):
 
 def save_checkpoint(path: str | os.PathLike, net: VOFramework, config: TrainConfig, step: int = 0,
                     optimizer_state: dict | None = None, rng_state: dict | None = None,
-                    info: dict[str, Any] | None = None) -> None:
-    """Write ``net``'s weights, ``config`` and the training state to ``path`` atomically."""
+                    info: dict[str, Any] | None = None, weights: dict[str, torch.Tensor] | None = None,
+                    extra: dict[str, Any] | None = None) -> None:
+    """Write ``net``'s weights (or ``weights``, a state dict of ``net``'s keys, instead), ``config`` and the
+    training state to ``path`` atomically; ``extra`` adds top-level entries (the trainer's weight average)."""
+    weights = net.state_dict() if weights is None else weights
     payload = {
+        **(extra or {}),
         "format": FORMAT,
         "format_version": FORMAT_VERSION,
         "config": config.model_dump(mode="json"),
-        "state_dict": {k: v.detach().cpu() for k, v in net.state_dict().items()},
+        "state_dict": {k: v.detach().cpu() for k, v in weights.items()},
         "step": int(step),
         "optimizer": optimizer_state,
         "rng": rng_state,
@@ -134,10 +138,12 @@ def load_checkpoint_config(path: str | os.PathLike) -> TrainConfig:
 def export_checkpoint(source: str | os.PathLike, destination: str | os.PathLike,
                       info: dict[str, Any] | None = None) -> dict[str, Any]:
     """Write an inference copy of a training checkpoint: the same weights, config and step, without the
-    optimiser and RNG state (a third of the size), ``info`` merged into its info block. Returns that block."""
+    optimiser, RNG and weight-average state (a third of the size), ``info`` merged into its info block.
+    Returns that block."""
     payload = read_checkpoint(source)
     config = checkpoint_config(payload, source)
     VOFramework(config.model)  # a config that no longer builds fails here, not in a user's job
+    payload.pop("weight_average", None)
     exported = {**payload, "optimizer": None, "rng": None,
                 "info": {**payload.get("info", {}), **(info or {}), "exported_from_step": int(payload["step"])}}
     buffer = io.BytesIO()

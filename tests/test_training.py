@@ -21,7 +21,7 @@ from model.synthetic import make_sequence
 from model.training.config import DataConfig, IFGConfig, ModelConfig, OptimConfig, TrainConfig, preset
 from model.training.data import FrameStore, WindowSampler, mirror_window, open_training_sequences
 from model.training.schedule import StagedSchedule
-from model.training.trainer import CHECKPOINT_NAME, CONFIG_NAME, LOG_NAME, Trainer
+from model.training.trainer import AVERAGE_NAME, CHECKPOINT_NAME, CONFIG_NAME, LOG_NAME, Trainer
 from model.warping import warp_by_disparity, warp_by_pose
 from services.cli import build_app
 from tests import plane_scene as ps
@@ -225,6 +225,39 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path):
         torch.testing.assert_close(a[key], b[key], atol=1e-5, rtol=1e-4, msg=key)
 
 
+def test_the_weight_average_is_saved_beside_the_iterate_and_survives_a_resume(tmp_path):
+    from model.checkpoint import export_checkpoint, load_framework
+
+    seq = ps.sequence(frames=5, width=160, height=64)
+    cfg = tiny_train_config(steps=4, depth_fraction=0.0, weight_average=0.9)
+    full = Trainer(cfg, [seq], tmp_path / "full", device="cpu").run()
+    average = read_checkpoint(tmp_path / "full" / AVERAGE_NAME)
+    last = read_checkpoint(full.checkpoint)
+    assert average["step"] == 4 and average["optimizer"] is None and average["info"]["weight_average_updates"] == 4
+    assert last["weight_average"]["updates"] == 4
+    key = "pose_net.pose_estimator.translation.4.weight"
+    assert not torch.allclose(average["state_dict"][key], last["state_dict"][key])  # an average, not the iterate
+    # a run stopped after 2 steps and resumed ends with the same average as the uninterrupted one
+    Trainer(cfg, [seq], tmp_path / "split", device="cpu").run(steps=2)
+    Trainer(cfg, [seq], tmp_path / "split", device="cpu").run(resume=tmp_path / "split" / CHECKPOINT_NAME, steps=4)
+    resumed = read_checkpoint(tmp_path / "split" / AVERAGE_NAME)["state_dict"]
+    for name in average["state_dict"]:
+        torch.testing.assert_close(average["state_dict"][name], resumed[name], atol=1e-5, rtol=1e-4, msg=name)
+    # the exported copy of the iterate carries no averaging state; the average itself exports like any run
+    export_checkpoint(full.checkpoint, tmp_path / "last.ckpt")
+    assert "weight_average" not in read_checkpoint(tmp_path / "last.ckpt")
+    export_checkpoint(tmp_path / "full" / AVERAGE_NAME, tmp_path / "average.ckpt")
+    loaded, _, _ = load_framework(tmp_path / "average.ckpt", ("pose",))  # strict: every weight is there
+    torch.testing.assert_close(loaded.state_dict()[key], average["state_dict"][key])
+    # a config that asks for an average cannot resume a checkpoint written without one
+    Trainer(tiny_train_config(steps=2, depth_fraction=0.0), [seq], tmp_path / "plain", device="cpu").run()
+    plain = read_checkpoint(tmp_path / "plain" / CHECKPOINT_NAME)
+    plain["config"]["weight_average"] = 0.9
+    torch.save(plain, tmp_path / "plain" / "asks.ckpt")
+    with pytest.raises(InputError, match="weight average"):
+        Trainer(cfg, [seq], tmp_path / "plain", device="cpu").run(resume=tmp_path / "plain" / "asks.ckpt")
+
+
 def test_train_cli_on_a_folder_sequence(tmp_path):
     from model.data.folder import write_folder_sequence
 
@@ -249,6 +282,9 @@ def test_train_cli_on_a_folder_sequence(tmp_path):
     too_many = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--dis-passes", "5",
                                            "--out", str(tmp_path / "passes"), "-q"])
     assert too_many.exit_code == 2 and "dis_passes" in too_many.output, too_many.output
+    whole = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--weight-average", "1",
+                                        "--out", str(tmp_path / "average"), "-q"])
+    assert whole.exit_code == 2 and "weight_average" in whole.output, whole.output
     for size, problem in (("96x300", "multiples of 32"), ("96", "HxW")):
         wrong = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--size", size,
                                             "--out", str(tmp_path / "wrong"), "-q"])

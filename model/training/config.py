@@ -250,6 +250,10 @@ class TrainConfig(_Config):
         checkpoint_every: write ``last.ckpt`` every this many steps (and at the end).
         log_every: append a line to ``train_log.jsonl`` every this many steps.
         amp: bf16 autocast on CUDA (ignored on CPU).
+        weight_average: the decay of an exponential moving average of the weights kept beside the iterate
+            (:class:`~model.training.weight_average.WeightAverage`, updated every step, the BatchNorm
+            statistics included) and written to ``average.ckpt`` with each checkpoint; ``None``: off. 0.995
+            averages over about the last 200 steps.
     """
 
     preset: str = "paper"
@@ -264,6 +268,7 @@ class TrainConfig(_Config):
     log_every: int = 20
     seed: int = 0
     amp: bool = True
+    weight_average: float | None = Field(None, ge=0.0, lt=1.0)
 
     def to_json(self) -> str:
         return self.model_dump_json(indent=2)

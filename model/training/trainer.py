@@ -10,8 +10,10 @@
 * ablations: ``config.model.ablation`` / ``config.model.tape`` / ``config.loss.pose_consistency``;
 * device: CPU, or CUDA with bf16 autocast (``config.amp``); every random source is seeded;
 * outputs in ``out_dir``: ``config.json``, ``last.ckpt`` (every ``checkpoint_every`` steps and at the end,
-  with optimiser and RNG state) and ``train_log.jsonl`` next to it (one JSON object per logged step: step,
-  stage, lr, every loss term, pose errors against ground truth when the data has it, throughput).
+  with optimiser and RNG state), ``average.ckpt`` beside it when ``config.weight_average`` is set (the
+  moving average of the weights, a checkpoint like any other) and ``train_log.jsonl`` (one JSON object per
+  logged step: step, stage, lr, every loss term, pose errors against ground truth when the data has it,
+  throughput).
 * resume: ``run(resume=path)`` continues from a checkpoint's step with its config, optimiser and RNG state.
 """
 
@@ -29,14 +31,17 @@ import torch
 
 from model.atomic import atomic_write_text
 from model.checkpoint import checkpoint_config, load_state_strict, read_checkpoint, save_checkpoint
+from model.errors import InputError
 from model.networks.framework import VOFramework
 from model.sequence import StereoSequence
 from model.training.config import TrainConfig
 from model.training.data import FrameStore, WindowSampler
 from model.training.objective import framework_losses, pose_errors
 from model.training.schedule import StagedSchedule
+from model.training.weight_average import WeightAverage
 
 CHECKPOINT_NAME = "last.ckpt"
+AVERAGE_NAME = "average.ckpt"
 CONFIG_NAME = "config.json"
 LOG_NAME = "train_log.jsonl"
 
@@ -126,9 +131,15 @@ class Trainer:
         params = [p for p in net.parameters() if p.requires_grad]
         optimizer = torch.optim.Adam(params, lr=cfg.optim.lr, betas=cfg.optim.betas,
                                      weight_decay=cfg.optim.weight_decay)
+        average = WeightAverage(net, cfg.weight_average) if cfg.weight_average is not None else None
         start = 0
         if payload is not None:
             load_state_strict(net, payload["state_dict"], str(resume))
+            if average is not None:
+                if "weight_average" not in payload:
+                    raise InputError(f"{resume}: the config asks for a weight average and the checkpoint has none",
+                                     code="bad_checkpoint")
+                average.load_state_dict(payload["weight_average"])
             if payload.get("optimizer"):
                 optimizer.load_state_dict(payload["optimizer"])
             start = int(payload["step"])
@@ -148,6 +159,8 @@ class Trainer:
                 group["lr"] = lr
             batch = sampler.sample(cfg.data.batch_size).to(self.device)
             out = optimisation_step(net, batch, cfg, stage, pc_factor, optimizer, params, use_amp)
+            if average is not None:
+                average.update()
             terms = dict(out.terms)
             if out.poses is not None and batch.T_gt is not None:
                 terms.update(pose_errors(out.poses.cpu(), batch.T_gt.cpu()))
@@ -161,20 +174,27 @@ class Trainer:
                     fh.write(json.dumps(record) + "\n")
                 t_last, steps_since_log = now, 0
             if done % cfg.checkpoint_every == 0 or done == cfg.steps:
-                self._save(net, optimizer, sampler, done)
+                self._save(net, optimizer, sampler, done, average)
             if self.on_step:
                 self.on_step(done, cfg.steps, terms)
         if start >= cfg.steps and not self.checkpoint_path.exists():
-            self._save(net, optimizer, sampler, start)
+            self._save(net, optimizer, sampler, start, average)
         return TrainResult(self.checkpoint_path, log_path, max(start, cfg.steps), terms)
 
-    def _save(self, net: VOFramework, optimizer: torch.optim.Optimizer, sampler: WindowSampler, step: int) -> None:
+    def _save(self, net: VOFramework, optimizer: torch.optim.Optimizer, sampler: WindowSampler, step: int,
+              average: WeightAverage | None) -> None:
         rng = {"torch": torch.get_rng_state(), "numpy_sampler": sampler.rng.bit_generator.state,
                "python": list(random.getstate()[1])}
         if torch.cuda.is_available():
             rng["cuda"] = torch.cuda.get_rng_state_all()
-        save_checkpoint(self.checkpoint_path, net, self.config, step, optimizer.state_dict(), rng,
-                        info={"device": str(self.device), "sequences": [s.name for s in self.sequences]})
+        info = {"device": str(self.device), "sequences": [s.name for s in self.sequences]}
+        extra = None
+        if average is not None:
+            extra = {"weight_average": average.state_dict()}
+            save_checkpoint(self.out_dir / AVERAGE_NAME, net, self.config, step, weights=average.state,
+                            info=dict(info, weight_average_updates=average.updates))
+        save_checkpoint(self.checkpoint_path, net, self.config, step, optimizer.state_dict(), rng, info=info,
+                        extra=extra)
 
     @staticmethod
     def _restore_rng(rng: dict | None, sampler: WindowSampler) -> None:

@@ -46,6 +46,19 @@ class WeightAverage:
                 self.state[key].copy_(value)
         self.updates += 1
 
+    def state_dict(self) -> dict:
+        """The average and its update count, for a checkpoint (tensors on the CPU)."""
+        return {"updates": self.updates, "state": {k: v.detach().cpu().clone() for k, v in self.state.items()}}
+
+    def load_state_dict(self, saved: dict) -> None:
+        """Continue from :meth:`state_dict`'s output (every key of the module must be present)."""
+        missing = set(self.state) - set(saved["state"])
+        if missing:
+            raise KeyError(f"the saved weight average lacks {sorted(missing)[:8]}")
+        for key, value in self.state.items():
+            value.copy_(saved["state"][key].to(value.device))
+        self.updates = int(saved["updates"])
+
     def apply(self) -> None:
         """Load the average into the module (a no-op before the first update)."""
         if self.updates:

@@ -65,6 +65,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             help="TAPE's DF-Groups carry no gradient into DepthNet and F2FPE (default: the preset's)"),
         dis_passes: Optional[int] = typer.Option(None, "--dis-passes", min=1,
                                                  help="DIS IFG passes, the later ones on the residual motion"),
+        weight_average: Optional[float] = typer.Option(
+            None, "--weight-average",
+            help="also keep a moving average of the weights with this decay per step, written to "
+                 "OUT/average.ckpt (0.995: about the last 200 steps)"),
         device: str = typer.Option("auto", "--device", help="auto | cpu | cuda"),
         cache: Optional[Path] = typer.Option(None, "--cache", help="memory-map resized frames here (large data)"),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
@@ -74,7 +78,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
         from model.camera import parse_image_size
         from model.errors import InputError
-        from model.training.config import preset
+        from model.training.config import TrainConfig, preset
         from model.training.data import open_training_sequences
         from model.training.trainer import Trainer
 
@@ -92,6 +96,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                                 far_disparity_px=far_disparity_px, tape_detach_inputs=tape_detach_inputs)
             if seed is not None:
                 cfg = cfg.model_copy(update={"seed": seed})
+            if weight_average is not None:
+                cfg = TrainConfig.model_validate({**cfg.model_dump(), "weight_average": weight_average})
             sequences = open_training_sequences(data, sequence_id, work_dir=out / "extract")
         except (InputError, ValueError) as exc:
             typer.echo(f"error: {exc}", err=True)
