@@ -2,7 +2,8 @@
 
 Fine-tuning on a few hundred frames moves the weights by about as much from one step to the next as the whole
 adaptation does; the last iterate is then one sample of a wandering estimate. :class:`WeightAverage` keeps the
-average of the recent iterates instead; :meth:`WeightAverage.apply` writes it into the network.
+average of the recent iterates instead; :meth:`WeightAverage.apply` writes it into the network. The trainer
+keeps one beside the iterate when ``TrainConfig.weight_average`` is set (``tgvo train --weight-average``).
 """
 
 from __future__ import annotations
