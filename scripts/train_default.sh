@@ -13,7 +13,7 @@
 #
 # On 2 CPU cores each training run takes about 35-65 minutes (see model/assets/README.md). A rerun on another
 # CPU does not repeat the shipped weights to the digit: torch picks its CPU kernels by instruction set, and
-# training amplifies their rounding differences (README, "One recipe, several runs").
+# training amplifies their rounding differences (README, "One recipe, three runs").
 set -euo pipefail
 OUT=${1:-runs/default}
 SEEDS=$(seq 1000 1009)

@@ -162,8 +162,8 @@ class LossConfig(_Config):
         far_disparity_px: pixels whose DepthNet disparity is below this many pixels (at the network input) move
             by the rotation alone in the pose syntheses and the rigid-flow term, as if at infinity (None: every
             pixel at its DepthNet depth; beyond the paper). DepthNet cannot read depth from sub-pixel disparity:
-            the previous kitti-like default's DepthNet (commit cde4ae8) puts the sky at about 130 m (0.8 px at 96x320) and pixels beyond
-            40 m at 0.81 of their depth. With that depth, a metre of forward motion moves the top of the image
+            the DepthNet of commit cde4ae8's kitti-like default puts the sky at about 130 m (0.8 px at 96x320)
+            and pixels beyond 40 m at 0.81 of their depth. With that depth, a metre of forward motion moves the top of the image
             up, and the photometric pose term makes up for it by pitching up: its optimum is +0.017 deg/frame
             (+0.002 with exact depth), the pitch bias that default learned. With 1.5 px (67 m at 96x320), +0.005
             (``python scripts/photometric_pitch_probe.py --checkpoint default --seed 1 --far-disparity-px 1.5`` at
@@ -291,7 +291,7 @@ def preset(name: str) -> TrainConfig:
     and :class:`DataConfig`): the rigid-flow term at 0.2 on both pose estimators, pose syntheses over the
     pixels that stay in view, the far field (below 1.5 px of disparity) warped by the rotation alone, and
     mirrored windows half the time. 1600 steps (400 DepthNet-only at ~1.3-1.8 step/s, 1200 full at
-    ~0.45-0.6 step/s on 2 cores: 40-55 minutes).
+    ~0.33-0.6 step/s on 2 cores: 40-65 minutes).
     """
     if name == "paper":
         return TrainConfig(preset="paper")
