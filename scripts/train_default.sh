@@ -5,8 +5,9 @@
 #
 # 1. renders the training drives: kitti-like seeds 1000-1009 (seeds >= 1000 are reserved for training; the
 #    accuracy bench holds out 1-5, the classical VO was tuned on 100-102), 240 frames each at 192x640;
-# 2. trains the cpu preset with TAPE, and the same preset without TAPE (seed 1), each keeping a moving average
-#    of its weights (decay 0.995 per step, about the last 200 steps) in RUN/average.ckpt;
+# 2. trains the cpu preset with TAPE (at a tenth of the pose-consistency weight, the best TAPE setting measured),
+#    and the same preset without TAPE, both with seed 1, each keeping a moving average of its weights (decay
+#    0.995 per step, about the last 200 steps) in RUN/average.ckpt;
 # 3. exports both runs' averaged weights without optimiser state: the no-TAPE run, the more accurate one at
 #    this training length (see the README's accuracy section), to model/assets/default.ckpt, and the TAPE
 #    run to OUT/tape.ckpt, for `tgvo bench accuracy --variant OUT/tape.ckpt`.
@@ -25,7 +26,7 @@ for s in $SEEDS; do
   fi
   DATA+=(--data "$OUT/data/kitti-like-$s/sequences/00")
 done
-tgvo train --config cpu "${DATA[@]}" --out "$OUT/cpu-tape" --seed 1 --weight-average 0.995
+tgvo train --config cpu "${DATA[@]}" --out "$OUT/cpu-tape" --seed 1 --weight-average 0.995 --l-pc 0.1
 tgvo train --config cpu "${DATA[@]}" --out "$OUT/cpu-notape" --no-tape --seed 1 --weight-average 0.995
 INFO=(--info "data=synthetic kitti-like seeds 1000-1009, 240 frames each, rendered at 192x640"
       --info "command=bash scripts/train_default.sh")
