@@ -1,4 +1,4 @@
-"""Where a learned model's drift comes from: per-axis rotation bias, step length, and two oracle scores.
+"""Where a learned model's drift comes from: per-axis rotation bias, step length, and oracle scores.
 
 For each held-out drive (rendered as ``tgvo bench accuracy`` renders them, from the same cache) the checkpoint's
 F2FPE steps ``T_t_t1`` are compared with the ground truth's, frame by frame, on the frames that move (over 5 cm):
@@ -7,10 +7,15 @@ F2FPE steps ``T_t_t1`` are compared with the ground truth's, frame by frame, on 
   frame: x right, y down, z forward), degrees per frame. A constant bias integrates linearly along the drive,
   and 0.01 deg/frame is about 1 deg per 100 m at 1.2 m/frame;
 * ``spread_deg_per_frame``: their standard deviation, and ``true_rate_deg_per_frame``: the truth's own mean;
-* ``length_ratio``: the estimated path length over the true one;
+* ``roll_per_m_deg``: the least-squares line of the roll error against the true forward step ``tz``
+  (``[intercept deg/frame, slope deg/m]``): a slope with a small intercept is a roll that grows with speed;
+* ``length_ratio``: the estimated path length over the true one, and ``length_ratio_by_step``: the same on the
+  frames whose true step falls in each of :data:`STEP_BINS_M` (a ratio that falls with speed is a network
+  that pulls its steps towards the mean step);
 * ``t_err / r_err``: the KITTI metric as the bench scores it, then with every step's rotation replaced by the
-  true one (``true_rotations``: what the translations alone cost) and with only the yaw kept from the estimate
-  (``yaw_only``: what the yaw errors alone cost).
+  true one (``true_rotations``: what the translations alone cost), with only the yaw kept from the estimate
+  (``yaw_only``: what the yaw errors alone cost), with only the roll replaced by the truth (``true_roll``)
+  and with every step's length replaced by the true one, its rotation and direction kept (``true_lengths``).
 
     python scripts/pose_error_breakdown.py --checkpoint default --seeds 1,3,4
 
@@ -33,7 +38,8 @@ from model.synthetic.presets import preset_calibration
 from model.trajectory import Trajectory
 
 MOVING_M = 0.05
-YAW = 1  # ry: the camera's y axis points down, so yaw is the rotation about it
+YAW, ROLL = 1, 2  # ry: the camera's y axis points down, so yaw is the rotation about it; rz: the optical axis
+STEP_BINS_M = (0.05, 0.5, 1.0, 1.5, 3.0)
 
 
 def breakdown(gt: Trajectory, estimate: Trajectory) -> dict:
@@ -54,14 +60,32 @@ def breakdown(gt: Trajectory, estimate: Trajectory) -> dict:
     mixed = euler_true.copy()
     mixed[:, YAW] = euler_est[:, YAW]
     yaw_only[:, :3, :3] = euler_to_matrix(mixed)
+    true_roll = steps_est.copy()
+    mixed = euler_est.copy()
+    mixed[:, ROLL] = euler_true[:, ROLL]
+    true_roll[:, :3, :3] = euler_to_matrix(mixed)
+    true_lengths = steps_est.copy()
+    true_lengths[:, :3, 3] *= (length_true / np.maximum(length_est, 1e-9))[:, None]
+    roll_error = np.degrees(euler_est - euler_true)[moving, ROLL]
+    forward = steps_true[moving, 2, 3]
+    roll_line = np.linalg.lstsq(np.column_stack([np.ones_like(forward), forward]), roll_error, rcond=None)[0]
+    by_step = {}
+    for low, high in zip(STEP_BINS_M[:-1], STEP_BINS_M[1:]):
+        in_bin = (length_true > low) & (length_true <= high)
+        if in_bin.any():
+            by_step[f"{low:g}-{high:g} m"] = round(float(length_est[in_bin].sum() / length_true[in_bin].sum()), 3)
     return {
         "bias_deg_per_frame": np.degrees(euler_est - euler_true)[moving].mean(axis=0).round(4).tolist(),
         "spread_deg_per_frame": np.degrees(euler_est - euler_true)[moving].std(axis=0).round(4).tolist(),
         "true_rate_deg_per_frame": np.degrees(euler_true)[moving].mean(axis=0).round(4).tolist(),
+        "roll_per_m_deg": roll_line.round(4).tolist(),
         "length_ratio": round(float(length_est[moving].sum() / length_true[moving].sum()), 4),
+        "length_ratio_by_step": by_step,
         "t_err_r_err": score(steps_est),
         "true_rotations": score(true_rotations),
         "yaw_only": score(yaw_only),
+        "true_roll": score(true_roll),
+        "true_lengths": score(true_lengths),
     }
 
 
@@ -84,8 +108,10 @@ def main() -> None:
         result = LearnedEstimator(checkpoint, device="cpu").estimate(sequence)
         rows[f"kitti-like seed {seed}"] = breakdown(sequence.ground_truth, result.trajectory)
         print(json.dumps({f"kitti-like seed {seed}": rows[f"kitti-like seed {seed}"]}), flush=True)
-    mean_bias = np.mean([r["bias_deg_per_frame"] for r in rows.values()], axis=0).round(4).tolist()
-    print(json.dumps({"checkpoint": str(checkpoint), "mean_bias_deg_per_frame": mean_bias}))
+    means = {f"mean_{key}": np.mean([r[key] for r in rows.values()], axis=0).round(4).tolist()
+             for key in ("bias_deg_per_frame", "roll_per_m_deg", "t_err_r_err", "true_rotations", "true_roll",
+                         "true_lengths")}
+    print(json.dumps({"checkpoint": str(checkpoint), **means}))
 
 
 if __name__ == "__main__":

@@ -1,0 +1,51 @@
+"""scripts/pose_error_breakdown.py: the per-axis bias, roll-per-metre and step-length readings of the README."""
+
+import importlib.util
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from model.geometry import euler_to_matrix
+from model.trajectory import Trajectory
+
+SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "pose_error_breakdown.py"
+
+
+@pytest.fixture(scope="module")
+def script():
+    spec = importlib.util.spec_from_file_location("pose_error_breakdown", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _drive(step_m: np.ndarray, euler_rad: np.ndarray) -> Trajectory:
+    """A trajectory of forward steps ``step_m (N,)`` m with per-step rotations ``euler_rad (N,3)``."""
+    steps = np.tile(np.eye(4), (len(step_m), 1, 1))
+    steps[:, :3, :3] = euler_to_matrix(euler_rad)
+    steps[:, 2, 3] = step_m
+    n = len(step_m) + 1
+    return Trajectory.from_relative(steps, np.arange(n) * 0.1, np.arange(n))
+
+
+def test_a_roll_that_grows_with_speed_and_steps_short_at_speed_are_read_as_such(script):
+    rng = np.random.default_rng(0)
+    step_m = rng.uniform(0.2, 1.4, 600)
+    euler_true = np.zeros((600, 3))
+    euler_true[:, 1] = np.radians(0.3) * np.sin(np.arange(600) / 40.0)  # turns both ways
+    roll_per_m = np.radians(-0.014)
+    euler_est = euler_true.copy()
+    euler_est[:, 2] += roll_per_m * step_m
+    short_at_speed = np.where(step_m > 1.0, 0.9, 1.0)
+    gt, estimate = _drive(step_m, euler_true), _drive(step_m * short_at_speed, euler_est)
+    row = script.breakdown(gt, estimate)
+    intercept, slope = row["roll_per_m_deg"]
+    assert abs(intercept) < 1e-4 and slope == pytest.approx(-0.014, abs=1e-4)
+    assert row["bias_deg_per_frame"][0] == pytest.approx(0.0, abs=1e-6)  # no pitch error put in
+    assert row["length_ratio_by_step"]["0.05-0.5 m"] == pytest.approx(1.0)
+    assert row["length_ratio_by_step"]["1-1.5 m"] == pytest.approx(0.9)
+    # the oracles remove what they replace: the true roll leaves the step error, the true lengths the roll
+    assert row["true_roll"][1] < 0.1 * row["t_err_r_err"][1]
+    assert row["true_lengths"][0] < row["t_err_r_err"][0]
+    assert row["true_rotations"][1] == pytest.approx(0.0, abs=1e-6)
