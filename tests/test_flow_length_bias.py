@@ -1,21 +1,15 @@
 """scripts/flow_length_bias.py: the length-ratio reading behind the README's flow table."""
 
-import importlib.util
-from pathlib import Path
-
 import cv2
 import numpy as np
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "flow_length_bias.py"
+from tests.script_module import load_script
 
 
 @pytest.fixture(scope="module")
 def script():
-    spec = importlib.util.spec_from_file_location("flow_length_bias", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("flow_length_bias")
 
 
 def test_length_ratios_read_each_bin_of_a_flow_that_is_half_as_long_above_20_px(script):

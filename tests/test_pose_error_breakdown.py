@@ -1,23 +1,16 @@
 """scripts/pose_error_breakdown.py: the per-axis bias, roll-per-metre and step-length readings of the README."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from model.geometry import euler_to_matrix
 from model.trajectory import Trajectory
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "pose_error_breakdown.py"
+from tests.script_module import load_script
 
 
 @pytest.fixture(scope="module")
 def script():
-    spec = importlib.util.spec_from_file_location("pose_error_breakdown", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("pose_error_breakdown")
 
 
 def _drive(step_m: np.ndarray, euler_rad: np.ndarray) -> Trajectory:

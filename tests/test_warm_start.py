@@ -1,8 +1,5 @@
 """scripts/warm_start.py: an exported checkpoint turned into one that ``Trainer.run(resume=...)`` continues."""
 
-import importlib.util
-from pathlib import Path
-
 import pytest
 import torch
 
@@ -10,17 +7,13 @@ from model.checkpoint import export_checkpoint, read_checkpoint
 from model.errors import InputError
 from model.training.trainer import AVERAGE_NAME, CHECKPOINT_NAME, Trainer
 from tests import plane_scene as ps
+from tests.script_module import load_script
 from tests.test_training import _log, tiny_train_config
-
-SCRIPT = Path(__file__).resolve().parents[1] / "scripts" / "warm_start.py"
 
 
 @pytest.fixture(scope="module")
 def script():
-    spec = importlib.util.spec_from_file_location("warm_start", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script("warm_start")
 
 
 def test_an_exported_average_continues_with_a_changed_config_and_a_fresh_optimiser(script, tmp_path):
