@@ -42,6 +42,15 @@ YAW, ROLL = 1, 2  # ry: the camera's y axis points down, so yaw is the rotation 
 STEP_BINS_M = (0.05, 0.5, 1.0, 1.5, 3.0)
 
 
+def _one_axis_from(steps: np.ndarray, euler: np.ndarray, other_euler: np.ndarray, axis: int) -> np.ndarray:
+    """A copy of ``steps (N,4,4)`` whose rotations are ``euler (N,3)`` with angle ``axis`` from ``other_euler``."""
+    mixed = euler.copy()
+    mixed[:, axis] = other_euler[:, axis]
+    out = steps.copy()
+    out[:, :3, :3] = euler_to_matrix(mixed)
+    return out
+
+
 def breakdown(gt: Trajectory, estimate: Trajectory) -> dict:
     """The module doc's figures for one drive (both trajectories on the same frames)."""
     steps_true, steps_est = gt.relative_motions(), estimate.relative_motions()
@@ -49,6 +58,7 @@ def breakdown(gt: Trajectory, estimate: Trajectory) -> dict:
     length_true = np.linalg.norm(steps_true[:, :3, 3], axis=1)
     length_est = np.linalg.norm(steps_est[:, :3, 3], axis=1)
     moving = length_true > MOVING_M
+    error_deg = np.degrees(euler_est - euler_true)[moving]
 
     def score(steps: np.ndarray) -> list[float]:
         report = evaluate(gt, Trajectory.from_relative(steps, gt.timestamps_s, gt.frame_indices), alignment="none")
@@ -56,27 +66,20 @@ def breakdown(gt: Trajectory, estimate: Trajectory) -> dict:
 
     true_rotations = steps_est.copy()
     true_rotations[:, :3, :3] = steps_true[:, :3, :3]
-    yaw_only = steps_true.copy()
-    mixed = euler_true.copy()
-    mixed[:, YAW] = euler_est[:, YAW]
-    yaw_only[:, :3, :3] = euler_to_matrix(mixed)
-    true_roll = steps_est.copy()
-    mixed = euler_est.copy()
-    mixed[:, ROLL] = euler_true[:, ROLL]
-    true_roll[:, :3, :3] = euler_to_matrix(mixed)
+    yaw_only = _one_axis_from(steps_true, euler_true, euler_est, YAW)
+    true_roll = _one_axis_from(steps_est, euler_est, euler_true, ROLL)
     true_lengths = steps_est.copy()
     true_lengths[:, :3, 3] *= (length_true / np.maximum(length_est, 1e-9))[:, None]
-    roll_error = np.degrees(euler_est - euler_true)[moving, ROLL]
     forward = steps_true[moving, 2, 3]
-    roll_line = np.linalg.lstsq(np.column_stack([np.ones_like(forward), forward]), roll_error, rcond=None)[0]
+    roll_line = np.linalg.lstsq(np.column_stack([np.ones_like(forward), forward]), error_deg[:, ROLL], rcond=None)[0]
     by_step = {}
     for low, high in zip(STEP_BINS_M[:-1], STEP_BINS_M[1:]):
         in_bin = (length_true > low) & (length_true <= high)
         if in_bin.any():
             by_step[f"{low:g}-{high:g} m"] = round(float(length_est[in_bin].sum() / length_true[in_bin].sum()), 3)
     return {
-        "bias_deg_per_frame": np.degrees(euler_est - euler_true)[moving].mean(axis=0).round(4).tolist(),
-        "spread_deg_per_frame": np.degrees(euler_est - euler_true)[moving].std(axis=0).round(4).tolist(),
+        "bias_deg_per_frame": error_deg.mean(axis=0).round(4).tolist(),
+        "spread_deg_per_frame": error_deg.std(axis=0).round(4).tolist(),
         "true_rate_deg_per_frame": np.degrees(euler_true)[moving].mean(axis=0).round(4).tolist(),
         "roll_per_m_deg": roll_line.round(4).tolist(),
         "length_ratio": round(float(length_est[moving].sum() / length_true[moving].sum()), 4),

@@ -5,7 +5,7 @@ import torch
 
 from model.checkpoint import export_checkpoint, read_checkpoint
 from model.errors import InputError
-from model.training.trainer import AVERAGE_NAME, CHECKPOINT_NAME, Trainer
+from model.training.trainer import AVERAGE_NAME, CHECKPOINT_NAME, LOG_NAME, Trainer
 from tests import plane_scene as ps
 from tests.script_module import load_script
 from tests.test_training import _log, tiny_train_config
@@ -32,7 +32,7 @@ def test_an_exported_average_continues_with_a_changed_config_and_a_fresh_optimis
     continued = read_checkpoint(result.checkpoint)
     assert continued["step"] == 4 and continued["config"]["loss"]["rigid_flow"] == 0.5
     assert continued["weight_average"]["updates"] == 4 and (tmp_path / "continued" / AVERAGE_NAME).is_file()
-    assert [r["step"] for r in _log(tmp_path / "continued" / "train_log.jsonl")] == [3, 4]
+    assert [r["step"] for r in _log(tmp_path / "continued" / LOG_NAME)] == [3, 4]
     key = "pose_net.pose_estimator.translation.4.weight"
     assert not torch.equal(continued["state_dict"][key], exported["state_dict"][key])  # it trained on
     assert (tmp_path / "continued" / CHECKPOINT_NAME) == result.checkpoint
