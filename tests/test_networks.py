@@ -356,3 +356,28 @@ def test_bench_model_cli_reports_flops_and_rates(tmp_path):
     assert cpu["train_forward_windows_per_s"] > 0
     bad = CliRunner().invoke(build_app(), ["bench", "model", "--json", str(out), "--presets", "nope"])
     assert bad.exit_code == 2
+
+
+def test_pose_depth_detached_leaves_depth_net_to_the_stereo_terms():
+    cfg = tiny_model_config(tape=False)
+    b, n, h, w = 1, 3, cfg.height, cfg.width
+    batch = Batch(torch.rand(b, n, 3, h, w), torch.rand(b, n, 3, h, w), _K(b, h, w), torch.full((b,), 0.5))
+    torch.manual_seed(0)
+    net = VOFramework(cfg).train()
+
+    def gradients(loss_cfg, stage):
+        net.zero_grad(set_to_none=True)
+        framework_losses(net, batch, loss_cfg, stage).total.backward()
+        return {name: p.grad.clone() for name, p in net.named_parameters() if p.grad is not None}
+
+    loss_cfg = preset("cpu").loss
+    stereo_only = gradients(loss_cfg, "depth")
+    detached = gradients(loss_cfg.model_copy(update={"pose_depth_detached": True}), "full")
+    joint = gradients(loss_cfg, "full")
+    depth_params = [name for name in stereo_only if name.startswith("depth_net.")]
+    assert depth_params
+    for name in depth_params:
+        torch.testing.assert_close(detached[name], stereo_only[name])
+    assert any(not torch.allclose(joint[name], stereo_only[name]) for name in depth_params)
+    pose_head = "pose_net.pose_estimator.translation.4.weight"
+    torch.testing.assert_close(detached[pose_head], joint[pose_head])  # the pose learns as before

@@ -174,6 +174,10 @@ class LossConfig(_Config):
             or the FFG (beyond the paper, which trains everything jointly). Measured with the ``cpu`` preset,
             ``l_pc`` 0.1 (README): F2FPE 7.02 % t_err on kitti-like drives against 5.96 % trained jointly and
             4.34 % without TAPE; 22.5 % on malaga-like drives against 25.2 and 26.2 %. Off by default.
+        pose_depth_detached: the pose syntheses (F2FPE's and TAPE's) read DepthNet's depth without gradient, so
+            DepthNet learns from the stereo terms alone and the pose term cannot bend the depth towards the
+            pose network's motion (beyond the paper, which trains both on the pose term). The metric scale
+            then comes from the stereo baseline alone. Off by default.
     """
 
     alpha: float = 0.85
@@ -192,6 +196,7 @@ class LossConfig(_Config):
     pose_in_view_only: bool = False
     far_disparity_px: float | None = Field(None, gt=0.0)
     tape_detach_inputs: bool = False
+    pose_depth_detached: bool = False
 
     def pose_consistency_weight(self, ablation: str) -> float:
         if self.pose_consistency is not None:

@@ -228,6 +228,8 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
         left_disps = [d[:, :1].float().reshape(b, n, 1, *d.shape[-2:]) for d in disps]
         # the pose synthesis of pair (a, b) renders frame b from frame a with b's depth and T_a_b
         target_disps = [torch.cat([d[:, 1:].flatten(0, 1), d[:, :-1].flatten(0, 1)]) for d in left_disps]
+        if cfg.pose_depth_detached:
+            target_disps = [d.detach() for d in target_disps]
         first_disp = torch.cat([left_disps[0][:, :-1].flatten(0, 1), left_disps[0][:, 1:].flatten(0, 1)])
         norm_px = flow_scale_px(net.config)
         terms["pose"] = _pose_synthesis(pyr0, pyr1, target_disps, torch.cat([T_fwd, T_bwd]), K_pairs, base_pairs,

@@ -63,6 +63,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         tape_detach_inputs: Optional[bool] = typer.Option(
             None, "--tape-detach-inputs/--tape-trains-inputs",
             help="TAPE's DF-Groups carry no gradient into DepthNet and F2FPE (default: the preset's)"),
+        pose_depth_detached: Optional[bool] = typer.Option(
+            None, "--pose-depth-detached/--pose-trains-depth",
+            help="the pose syntheses carry no gradient into DepthNet, which learns from the stereo terms "
+                 "alone (default: the preset's)"),
         dis_passes: Optional[int] = typer.Option(None, "--dis-passes", min=1,
                                                  help="DIS IFG passes, the later ones on the residual motion"),
         weight_average: Optional[float] = typer.Option(
@@ -93,7 +97,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 far_disparity_px = None
             cfg = _with_options(cfg, "loss", pose_consistency=pose_consistency, rigid_flow=rigid_flow,
                                 rigid_flow_max_px=rigid_flow_max_px, pose_in_view_only=pose_in_view_only,
-                                far_disparity_px=far_disparity_px, tape_detach_inputs=tape_detach_inputs)
+                                far_disparity_px=far_disparity_px, tape_detach_inputs=tape_detach_inputs,
+                                pose_depth_detached=pose_depth_detached)
             if seed is not None:
                 cfg = cfg.model_copy(update={"seed": seed})
             if weight_average is not None:
