@@ -48,7 +48,7 @@ def disparity_error_by_range(disp_px: np.ndarray, true_disp_px: np.ndarray, fx_b
     return rows
 
 
-def _true_disparity(depth_m: np.ndarray, fx_baseline: float, width: int, height: int) -> np.ndarray:
+def true_disparity(depth_m: np.ndarray, fx_baseline: float, width: int, height: int) -> np.ndarray:
     """The renderer's ``depth_m (H,W)`` as disparity pixels at ``width x height`` (inverse depth averaged)."""
     import cv2
 
@@ -81,7 +81,7 @@ def main() -> None:
             image, depth = ((frame.left, frame.depth_m) if kind == "direct"
                             else (frame.right[:, ::-1], frame.right_depth_m[:, ::-1]))
             images.append(_network_image(np.ascontiguousarray(image), width, height))
-            truth.append(_true_disparity(np.ascontiguousarray(depth), fx_baseline, width, height))
+            truth.append(true_disparity(np.ascontiguousarray(depth), fx_baseline, width, height))
         with torch.no_grad():
             depth = estimator._metric_depth(net, torch.stack(images), calib)[:, 0].numpy()
         rows = disparity_error_by_range(fx_baseline / depth, np.stack(truth), fx_baseline)
