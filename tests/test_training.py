@@ -97,6 +97,10 @@ def test_staged_schedule_halves_every_fifth_of_a_stage():
     ramp = StagedSchedule.from_fraction(100, 0.2, 1e-3, pc_warmup_fraction=0.25)  # 20 ramp steps from step 20
     factors = [ramp.pose_consistency_factor(k) for k in (0, 19, 20, 29, 39, 40, 99)]
     assert factors == [0.0, 0.0, 0.05, 0.5, 1.0, 1.0, 1.0]
+    depth_only = StagedSchedule.from_fraction(100, 1.0, 1e-3)
+    assert depth_only.depth_steps == 100 and {depth_only.stage(k) for k in range(100)} == {"depth"}
+    assert depth_only.learning_rate(19) == 1e-3 and depth_only.learning_rate(20) == 5e-4
+    assert StagedSchedule.from_fraction(100, 0.999, 1e-3).depth_steps == 99  # below 1: a full step is left
 
 
 # ------------------------------------------------------------------------------------------ data
@@ -295,6 +299,23 @@ def test_train_cli_on_a_folder_sequence(tmp_path):
     bad = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(tmp_path / "missing"),
                                       "--out", str(out)])
     assert bad.exit_code == 2 and "error:" in bad.output
+
+
+def test_train_cli_depth_only_with_a_wider_depth_net(tmp_path):
+    from model.data.folder import write_folder_sequence
+
+    data = write_folder_sequence(ps.sequence(frames=4, width=160, height=64), tmp_path / "plane")
+    out = tmp_path / "run"
+    result = CliRunner().invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--steps", "2",
+                                              "--out", str(out), "--size", "64x160", "--depth-only",
+                                              "--depth-width", "32", "-q"])
+    assert result.exit_code == 0, result.output
+    config = TrainConfig.from_json((out / "config.json").read_text())
+    assert config.depth_fraction == 1.0
+    assert config.model.depth.encoder_width == 32 and preset("cpu").model.depth.encoder_width == 16
+    assert config.model.depth.decoder_widths == tuple(2 * w for w in preset("cpu").model.depth.decoder_widths)
+    stages = [json.loads(line)["stage"] for line in (out / "train_log.jsonl").read_text().splitlines()]
+    assert stages == ["depth"]
 
 
 # ------------------------------------------------------------------------------------------ learning

@@ -248,7 +248,8 @@ class TrainConfig(_Config):
     Attributes:
         steps: total optimiser steps, both stages together.
         depth_fraction: the share of ``steps`` spent on stage 1 (DepthNet alone, stereo losses only); the
-            rest trains the whole framework (see :mod:`model.training.schedule`).
+            rest trains the whole framework (see :mod:`model.training.schedule`). 1: DepthNet alone
+            throughout (``tgvo train --depth-only``).
         pc_warmup_fraction: ``l_pc`` ramps linearly from 0 to its weight over this share of stage 2 (not in
             the paper: from a cold start the L1 consistency between two untrained estimators swamps the
             photometric gradients and holds both poses at zero; measured in tests/test_training.py).
@@ -267,7 +268,7 @@ class TrainConfig(_Config):
     optim: OptimConfig = Field(default_factory=OptimConfig)
     data: DataConfig = Field(default_factory=DataConfig)
     steps: int = 200_000
-    depth_fraction: float = 0.2
+    depth_fraction: float = Field(0.2, ge=0.0, le=1.0)
     pc_warmup_fraction: float = 0.25
     checkpoint_every: int = 1000
     log_every: int = 20

@@ -35,10 +35,14 @@ class StagedSchedule:
     def from_fraction(cls, total_steps: int, depth_fraction: float, lr: float, halvings: int = 5,
                       pc_warmup_fraction: float = 0.0) -> "StagedSchedule":
         """A schedule whose first stage takes ``depth_fraction`` of ``total_steps`` (rounded) and whose
-        pose-consistency warm-up takes ``pc_warmup_fraction`` of the second stage."""
+        pose-consistency warm-up takes ``pc_warmup_fraction`` of the second stage. A fraction below 1 leaves
+        the second stage at least one step; a fraction of 1 (or more) makes every step a DepthNet step."""
         if total_steps < 1:
             raise ValueError("a schedule needs at least one step")
-        depth_steps = min(total_steps - 1, round(total_steps * depth_fraction)) if depth_fraction > 0 else 0
+        if depth_fraction >= 1.0:
+            depth_steps = total_steps
+        else:
+            depth_steps = min(total_steps - 1, round(total_steps * depth_fraction)) if depth_fraction > 0 else 0
         depth_steps = max(depth_steps, 0)
         warmup = round((total_steps - depth_steps) * max(pc_warmup_fraction, 0.0))
         return cls(total_steps, depth_steps, lr, halvings, warmup)

@@ -30,6 +30,14 @@ def _with_options(cfg, section: str, **options):
     return cfg.model_copy(update={section: type(part).model_validate({**part.model_dump(), **update})})
 
 
+def _depth_with_width(depth, width: int) -> dict:
+    """``depth`` (a ``DepthNetConfig``) as a dict with encoder base ``width`` and its decoder widths scaled by
+    ``width / depth.encoder_width`` (rounded, at least 1)."""
+    factor = width / depth.encoder_width
+    return {**depth.model_dump(), "encoder_width": width,
+            "decoder_widths": tuple(max(1, round(w * factor)) for w in depth.decoder_widths)}
+
+
 def register(app: typer.Typer, bench: typer.Typer) -> None:
     """Add ``tgvo train``, ``tgvo export`` and ``tgvo bench model``."""
 
@@ -67,6 +75,12 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             None, "--pose-depth-detached/--pose-trains-depth",
             help="the pose syntheses carry no gradient into DepthNet, which learns from the stereo terms "
                  "alone (default: the preset's)"),
+        depth_only: bool = typer.Option(False, "--depth-only",
+                                        help="train DepthNet alone, on the stereo terms, for every step"),
+        depth_width: Optional[int] = typer.Option(
+            None, "--depth-width", min=1,
+            help="DepthNet's encoder base width; its decoder widths scale with it (default: the preset's, "
+                 "16 for cpu)"),
         dis_passes: Optional[int] = typer.Option(None, "--dis-passes", min=1,
                                                  help="DIS IFG passes, the later ones on the residual motion"),
         weight_average: Optional[float] = typer.Option(
@@ -90,6 +104,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             cfg = preset(config)
             height, width = parse_image_size(size) if size is not None else (None, None)
             cfg = _with_options(cfg, "model", ablation=ablation, tape=tape, height=height, width=width)
+            if depth_width is not None:
+                cfg = _with_options(cfg, "model", depth=_depth_with_width(cfg.model.depth, depth_width))
+            if depth_only:
+                cfg = cfg.model_copy(update={"depth_fraction": 1.0})
             if dis_passes is not None:
                 cfg = _with_options(cfg, "model", ifg={**cfg.model.ifg.model_dump(), "dis_passes": dis_passes})
             if far_disparity_px == 0.0:  # off, as --l-rigid 0 turns its term off
