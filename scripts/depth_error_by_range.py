@@ -56,27 +56,37 @@ def true_disparity(depth_m: np.ndarray, fx_baseline: float, width: int, height: 
     return fx_baseline * cv2.resize(inverse.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA)
 
 
-def main() -> None:
-    import torch
-
-    from model.inference import _network_image
+def sampled_drive(description: str):
+    """The command line of the depth probes (``--checkpoint``, ``--seed``, ``--frames``) and what they read:
+    ``(seed, estimator, scenario, calibration at the network size, frame indices)``, the frames every 16th
+    of the drive's moving frames away from its ends (every other pair of
+    :func:`photometric_pitch_probe.probe_drive`)."""
     from photometric_pitch_probe import probe_drive
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=description)
     parser.add_argument("--checkpoint", default="default")
     parser.add_argument("--seed", type=int, default=1, help="held-out kitti-like seed")
     parser.add_argument("--frames", type=int, default=800)
     args = parser.parse_args()
     estimator, scenario, calib, _, pairs = probe_drive(args.checkpoint, args.seed, args.frames)
+    return args.seed, estimator, scenario, calib, pairs[::2]
+
+
+def main() -> None:
+    import torch
+
+    from model.inference import _network_image
+
+    seed, estimator, scenario, calib, indices = sampled_drive(__doc__.splitlines()[0])
     net, config = estimator._model()
     height, width = config.model.height, config.model.width
     fx_baseline = calib.fx * calib.baseline_m
-    print(f"kitti-like seed {args.seed}, {len(pairs[::2])} frames at {width}x{height} (fx * baseline "
+    print(f"kitti-like seed {seed}, {len(indices)} frames at {width}x{height} (fx * baseline "
           f"{fx_baseline:.1f} px m); per range of true depth: share of pixels, median disparity ratio, "
           "median disparity error (px)")
     for kind in ("direct", "mirrored"):
         images, truth = [], []
-        for i in pairs[::2]:
+        for i in indices:
             frame = scenario.render(i, with_flow=False)
             image, depth = ((frame.left, frame.depth_m) if kind == "direct"
                             else (frame.right[:, ::-1], frame.right_depth_m[:, ::-1]))

@@ -17,8 +17,6 @@ Under a minute on 2 cores, most of it rendering.
 
 from __future__ import annotations
 
-import argparse
-
 import numpy as np
 import torch
 
@@ -52,21 +50,15 @@ def objective_along_path(disp: torch.Tensor, true_disp: torch.Tensor, left: torc
 
 
 def main() -> None:
-    from depth_error_by_range import true_disparity
+    from depth_error_by_range import sampled_drive, true_disparity
     from model.inference import _network_image
-    from photometric_pitch_probe import probe_drive
 
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--checkpoint", default="default")
-    parser.add_argument("--seed", type=int, default=1, help="held-out kitti-like seed")
-    parser.add_argument("--frames", type=int, default=800)
-    args = parser.parse_args()
-    estimator, scenario, calib, _, pairs = probe_drive(args.checkpoint, args.seed, args.frames)
+    seed, estimator, scenario, calib, indices = sampled_drive(__doc__.splitlines()[0])
     net, config = estimator._model()
     height, width = config.model.height, config.model.width
     fx_baseline = calib.fx * calib.baseline_m
     lefts, rights, truth = [], [], []
-    for i in pairs[::2]:
+    for i in indices:
         frame = scenario.render(i, with_flow=False)
         lefts.append(_network_image(frame.left, width, height))
         rights.append(_network_image(frame.right, width, height))
@@ -77,7 +69,7 @@ def main() -> None:
     with torch.no_grad():
         disp = net.depth_net(left)[0].float()
     names = ("stereo", "left_right", "smoothness", "regularisation", "total")
-    print(f"kitti-like seed {args.seed}, {len(lefts)} frames at {width}x{height}; weighted scale-0 stereo terms")
+    print(f"kitti-like seed {seed}, {len(lefts)} frames at {width}x{height}; weighted scale-0 stereo terms")
     print(f"{'':>16} " + " ".join(f"{name:>14}" for name in names))
     for lam, terms in objective_along_path(disp, true_disp, left, right, config.loss).items():
         print(f"{'lambda ' + format(lam, '.2f'):>16} " + " ".join(f"{terms[name]:>14.5f}" for name in names))

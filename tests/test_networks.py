@@ -242,13 +242,25 @@ def test_paper_preset_matches_the_paper_sizes():
 # ------------------------------------------------------------------------------------------ gradients
 
 
+def _window_batch(cfg: ModelConfig) -> Batch:
+    """One random window of 3 frames at ``cfg``'s input size."""
+    b, n, h, w = 1, 3, cfg.height, cfg.width
+    return Batch(torch.rand(b, n, 3, h, w), torch.rand(b, n, 3, h, w), _K(b, h, w), torch.full((b,), 0.5))
+
+
+def _parameter_gradients(net: VOFramework, batch: Batch, loss_cfg, stage: str = "full") -> dict[str, torch.Tensor]:
+    """The gradient of each of ``net``'s parameters that gets one from ``stage``'s losses on ``batch``."""
+    net.zero_grad(set_to_none=True)
+    framework_losses(net, batch, loss_cfg, stage).total.backward()
+    return {name: p.grad.clone() for name, p in net.named_parameters() if p.grad is not None}
+
+
 @pytest.mark.parametrize("ifg,ablation", [("dis", "f2fpe"), ("pwc", "f2fpe"), ("dis", "baseline+ffg")])
 def test_gradients_reach_every_learnable_parameter(ifg, ablation):
     torch.manual_seed(0)
     cfg = tiny_model_config(ifg=ifg, ablation=ablation)
     net = VOFramework(cfg).train()
-    b, n, h, w = 1, 3, cfg.height, cfg.width
-    batch = Batch(torch.rand(b, n, 3, h, w), torch.rand(b, n, 3, h, w), _K(b, h, w), torch.full((b,), 0.5))
+    batch = _window_batch(cfg)
     optimizer = torch.optim.SGD(net.parameters(), lr=1e-3)
     for _ in range(2):  # after one step: the residual blocks' zero-initialised last BN scales are no longer 0
         optimizer.zero_grad()
@@ -264,8 +276,7 @@ def test_gradients_reach_every_learnable_parameter(ifg, ablation):
 
 def test_rigid_flow_term_trains_the_pose_and_leaves_the_depth_net_alone():
     cfg = tiny_model_config(tape=False)
-    b, n, h, w = 1, 3, cfg.height, cfg.width
-    batch = Batch(torch.rand(b, n, 3, h, w), torch.rand(b, n, 3, h, w), _K(b, h, w), torch.full((b,), 0.5))
+    batch = _window_batch(cfg)
     grads = {}
     for weight in (0.0, 1.0):
         torch.manual_seed(0)
@@ -284,8 +295,7 @@ def test_rigid_flow_term_trains_the_pose_and_leaves_the_depth_net_alone():
 
 def test_rigid_flow_tape_adds_the_term_for_tapes_poses():
     cfg = tiny_model_config(tape=True)
-    b, n, h, w = 1, 3, cfg.height, cfg.width
-    batch = Batch(torch.rand(b, n, 3, h, w), torch.rand(b, n, 3, h, w), _K(b, h, w), torch.full((b,), 0.5))
+    batch = _window_batch(cfg)
     grads, terms = {}, {}
     for on in (False, True):
         torch.manual_seed(0)
@@ -303,22 +313,16 @@ def test_rigid_flow_tape_adds_the_term_for_tapes_poses():
 
 def test_tape_detach_inputs_keeps_tapes_terms_out_of_the_depth_net_and_the_ffg():
     cfg = tiny_model_config(tape=True)
-    b, n, h, w = 1, 3, cfg.height, cfg.width
-    batch = Batch(torch.rand(b, n, 3, h, w), torch.rand(b, n, 3, h, w), _K(b, h, w), torch.full((b,), 0.5))
+    batch = _window_batch(cfg)
     torch.manual_seed(0)
     net = VOFramework(cfg).train()
 
-    def gradients(loss_cfg):
-        net.zero_grad(set_to_none=True)
-        framework_losses(net, batch, loss_cfg, "full").total.backward()
-        return {name: p.grad.clone() for name, p in net.named_parameters() if p.grad is not None}
-
     loss_cfg = preset("cpu").loss
-    detached = gradients(loss_cfg.model_copy(update={"tape_detach_inputs": True}))
-    joint = gradients(loss_cfg)
+    detached = _parameter_gradients(net, batch, loss_cfg.model_copy(update={"tape_detach_inputs": True}))
+    joint = _parameter_gradients(net, batch, loss_cfg)
     tape = net.tape
     net.tape = None  # the same weights without TAPE's terms
-    without_tape = gradients(loss_cfg)
+    without_tape = _parameter_gradients(net, batch, loss_cfg)
     net.tape = tape
     shared = [name for name in without_tape if name.startswith(("depth_net.", "pose_net.ffg."))]
     assert shared
@@ -331,8 +335,7 @@ def test_tape_detach_inputs_keeps_tapes_terms_out_of_the_depth_net_and_the_ffg()
 def test_depth_stage_trains_only_the_depth_net():
     cfg = tiny_model_config()
     net = VOFramework(cfg).train()
-    b, n, h, w = 1, 3, cfg.height, cfg.width
-    batch = Batch(torch.rand(b, n, 3, h, w), torch.rand(b, n, 3, h, w), _K(b, h, w), torch.full((b,), 0.5))
+    batch = _window_batch(cfg)
     framework_losses(net, batch, preset("cpu").loss, "depth").total.backward()
     with_grad = {name.split(".")[0] for name, p in net.named_parameters() if p.grad is not None}
     assert with_grad == {"depth_net"}
@@ -360,20 +363,14 @@ def test_bench_model_cli_reports_flops_and_rates(tmp_path):
 
 def test_pose_depth_detached_leaves_depth_net_to_the_stereo_terms():
     cfg = tiny_model_config(tape=False)
-    b, n, h, w = 1, 3, cfg.height, cfg.width
-    batch = Batch(torch.rand(b, n, 3, h, w), torch.rand(b, n, 3, h, w), _K(b, h, w), torch.full((b,), 0.5))
+    batch = _window_batch(cfg)
     torch.manual_seed(0)
     net = VOFramework(cfg).train()
 
-    def gradients(loss_cfg, stage):
-        net.zero_grad(set_to_none=True)
-        framework_losses(net, batch, loss_cfg, stage).total.backward()
-        return {name: p.grad.clone() for name, p in net.named_parameters() if p.grad is not None}
-
     loss_cfg = preset("cpu").loss
-    stereo_only = gradients(loss_cfg, "depth")
-    detached = gradients(loss_cfg.model_copy(update={"pose_depth_detached": True}), "full")
-    joint = gradients(loss_cfg, "full")
+    stereo_only = _parameter_gradients(net, batch, loss_cfg, "depth")
+    detached = _parameter_gradients(net, batch, loss_cfg.model_copy(update={"pose_depth_detached": True}))
+    joint = _parameter_gradients(net, batch, loss_cfg)
     depth_params = [name for name in stereo_only if name.startswith("depth_net.")]
     assert depth_params
     for name in depth_params:
