@@ -177,7 +177,10 @@ class LossConfig(_Config):
         pose_depth_detached: the pose syntheses (F2FPE's and TAPE's) read DepthNet's depth without gradient, so
             DepthNet learns from the stereo terms alone and the pose term cannot bend the depth towards the
             pose network's motion (beyond the paper, which trains both on the pose term). The metric scale
-            then comes from the stereo baseline alone. Off by default.
+            then comes from the stereo baseline alone. Measured with the ``cpu`` preset, no TAPE, seed 1 (README,
+            "DepthNet's depth: the loss or the fit?"): 3.86 % t_err on kitti-like drives against the default's
+            3.75 %, and the same DepthNet error by depth range, so the pose term is not what biases DepthNet.
+            Off by default.
     """
 
     alpha: float = 0.85
