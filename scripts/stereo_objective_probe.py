@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from model.training.config import LossConfig
-from model.training.objective import stereo_terms
+from model.training.objective import stereo_terms, stereo_weights
 
 LAMBDAS = (0.0, 0.25, 0.5, 0.75, 1.0, 1.25)
 OFFSETS_PX = (-0.3, -0.15, 0.0, 0.15, 0.3)
@@ -32,8 +32,7 @@ def weighted_stereo_terms(disp: torch.Tensor, left: torch.Tensor, right: torch.T
     """The scale-0 stereo terms of ``disp (P,2,H,W)`` (left and right width-normalised disparity) for the
     images ``left``/``right (P,3,H,W)``, each times its weight in ``cfg``, and their sum (``total``)."""
     terms = stereo_terms([disp], [left], [right], cfg)
-    weights = {"stereo": 1.0, "left_right": cfg.left_right, "smoothness": cfg.smoothness,
-               "regularisation": cfg.regularisation}
+    weights = stereo_weights(cfg)
     weighted = {name: weights[name] * float(value) for name, value in terms.items()}
     weighted["total"] = sum(weighted.values())
     return weighted

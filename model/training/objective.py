@@ -188,6 +188,12 @@ def stereo_terms(disps: list[torch.Tensor], lefts: list[torch.Tensor], rights: l
     return {"stereo": stereo / n, "left_right": lr / n, "smoothness": smooth / n, "regularisation": reg / n}
 
 
+def stereo_weights(cfg: LossConfig) -> dict[str, float]:
+    """The weight of each of :func:`stereo_terms`' terms in the training objective."""
+    return {"stereo": 1.0, "smoothness": cfg.smoothness, "left_right": cfg.left_right,
+            "regularisation": cfg.regularisation}
+
+
 def _pair_pyramids(frame_pyramid: list[torch.Tensor], b: int, n: int) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
     """Directed pairs from per-frame pyramids (``(b*n,3,h,w)`` per scale): first images and second images,
     forward pairs ``(t, t+1)`` first, then backward pairs ``(t+1, t)``, each ``(2*b*(n-1),3,h,w)``."""
@@ -213,8 +219,9 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
     scales = len(disps)
     left_pyramid = image_pyramid(left, scales)
     terms = stereo_terms(disps, left_pyramid, image_pyramid(right, scales), cfg)
-    total = (terms["stereo"] + cfg.smoothness * terms["smoothness"] + cfg.left_right * terms["left_right"]
-             + cfg.regularisation * terms["regularisation"])
+    weights = stereo_weights(cfg)
+    total = (weights["stereo"] * terms["stereo"] + weights["smoothness"] * terms["smoothness"]
+             + weights["left_right"] * terms["left_right"] + weights["regularisation"] * terms["regularisation"])
     poses = None
     if stage == "full":
         fwd = b * pairs

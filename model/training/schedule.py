@@ -39,10 +39,8 @@ class StagedSchedule:
         the second stage at least one step; a fraction of 1 (or more) makes every step a DepthNet step."""
         if total_steps < 1:
             raise ValueError("a schedule needs at least one step")
-        if depth_fraction >= 1.0:
-            depth_steps = total_steps
-        else:
-            depth_steps = min(total_steps - 1, round(total_steps * depth_fraction)) if depth_fraction > 0 else 0
+        most = total_steps if depth_fraction >= 1.0 else total_steps - 1
+        depth_steps = min(most, round(total_steps * depth_fraction)) if depth_fraction > 0 else 0
         depth_steps = max(depth_steps, 0)
         warmup = round((total_steps - depth_steps) * max(pc_warmup_fraction, 0.0))
         return cls(total_steps, depth_steps, lr, halvings, warmup)
