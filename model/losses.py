@@ -10,6 +10,8 @@
 * :func:`pose_consistency` -- ``L_pc = sum_N ||T' - T||_1`` between TAPE's and F2FPE's pose vectors.
 * :func:`flow_consistency` -- not in the paper: the distance between the rigid flow of (depth, pose) and the
   measured flow (``LossConfig.rigid_flow``, off by default).
+* :func:`log_disparity_l1` -- not in the paper: the relative distance of a disparity to a stereo hint
+  (``LossConfig.stereo_hints``, off by default).
 
 All inputs are float tensors; images in [0,1], shapes in each docstring.
 """
@@ -108,3 +110,13 @@ def flow_consistency(rigid: torch.Tensor, measured: torch.Tensor, valid: torch.T
     ``(B,2,H,W)`` pixels, over ``valid (B,1,H,W)`` pixels, in units of ``norm_px`` pixels (scalar)."""
     distance = (rigid.float() - measured.float()).norm(dim=1, keepdim=True) / norm_px
     return masked_mean(distance, valid)
+
+
+def log_disparity_l1(disp: torch.Tensor, hint: torch.Tensor, use: torch.Tensor) -> torch.Tensor:
+    """Mean over all pixels of ``use * |log disp - log hint|``: the pixels where ``use`` is 0 count as 0, so the
+    term weighs as much as the share of pixels it is used on. All ``(B,1,H,W)``; disparities positive where
+    used (any common unit); ``use`` carries no gradient (scalar)."""
+    used = use.detach() > 0
+    safe_hint = torch.where(used, hint, torch.ones_like(hint))
+    distance = (disp.float().clamp_min(1e-7).log() - safe_hint.float().log()).abs()
+    return torch.where(used, distance, torch.zeros_like(distance)).mean()

@@ -2,7 +2,8 @@
 
 On every 16th frame of a held-out kitti-like drive (as ``scripts/depth_error_by_range.py`` samples them), the
 scale-0 stereo terms of the training objective (left and right synthesis, left-right consistency, smoothness,
-regularisation, each at the checkpoint's weight) are evaluated on the straight line from DepthNet's left and
+regularisation, each at the checkpoint's weight; the stereo-hint term, which needs a matcher's hints, is left
+out) are evaluated on the straight line from DepthNet's left and
 right disparities (``lambda = 0``) to the renderer's exact ones (``lambda = 1``; pixels without a true depth,
 the sky, keep DepthNet's value), and for DepthNet's disparities shifted by a few tenths of a pixel.
 
@@ -30,7 +31,9 @@ OFFSETS_PX = (-0.3, -0.15, 0.0, 0.15, 0.3)
 def weighted_stereo_terms(disp: torch.Tensor, left: torch.Tensor, right: torch.Tensor,
                           cfg: LossConfig) -> dict[str, float]:
     """The scale-0 stereo terms of ``disp (P,2,H,W)`` (left and right width-normalised disparity) for the
-    images ``left``/``right (P,3,H,W)``, each times its weight in ``cfg``, and their sum (``total``)."""
+    images ``left``/``right (P,3,H,W)``, each times its weight in ``cfg``, and their sum (``total``); without
+    the stereo-hint term."""
+    cfg = cfg.model_copy(update={"stereo_hints": 0.0})
     terms = stereo_terms([disp], [left], [right], cfg)
     weights = stereo_weights(cfg)
     weighted = {name: weights[name] * float(value) for name, value in terms.items()}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import cv2
@@ -23,7 +24,7 @@ from model.networks.tape import TAPE
 from model.synthetic import make_scenario
 from model.training.config import DepthNetConfig, IFGConfig, ModelConfig, PoseNetConfig, TAPEConfig, preset
 from model.training.data import resize_rgb
-from model.training.objective import Batch, framework_losses
+from model.training.objective import Batch, framework_losses, hint_pyramid
 from services.cli import build_app
 
 SIZES = [(64, 160), (96, 224)]
@@ -378,3 +379,41 @@ def test_pose_depth_detached_leaves_depth_net_to_the_stereo_terms():
     assert any(not torch.allclose(joint[name], stereo_only[name]) for name in depth_params)
     pose_head = "pose_net.pose_estimator.translation.4.weight"
     torch.testing.assert_close(detached[pose_head], joint[pose_head])  # the pose learns as before
+
+
+def test_pose_depth_from_hints_reads_the_hints_where_they_exist():
+    """With a hint at every pixel the pose syntheses read no DepthNet depth (DepthNet's gradient is the stereo
+    terms' alone) and the pose term changes; with no hint anywhere everything is as without the option."""
+    cfg = tiny_model_config(tape=False)
+    batch = _window_batch(cfg)
+    everywhere = dataclasses.replace(batch, hints=torch.full((1, 3, 2, cfg.height, cfg.width), 4.0 / cfg.width))
+    nowhere = dataclasses.replace(batch, hints=torch.full_like(everywhere.hints, float("nan")))
+    torch.manual_seed(0)
+    net = VOFramework(cfg).train()
+    loss_cfg = preset("cpu").loss
+    from_hints = loss_cfg.model_copy(update={"pose_depth_from_hints": True})
+    stereo_only = _parameter_gradients(net, batch, loss_cfg, "depth")
+    hinted = _parameter_gradients(net, everywhere, from_hints)
+    depth_params = [name for name in stereo_only if name.startswith("depth_net.")]
+    for name in depth_params:
+        torch.testing.assert_close(hinted[name], stereo_only[name])
+    torch.manual_seed(1)
+    plain_terms = framework_losses(net, batch, loss_cfg, "full").terms
+    torch.manual_seed(1)
+    assert framework_losses(net, nowhere, from_hints, "full").terms == plain_terms
+    torch.manual_seed(1)
+    assert framework_losses(net, everywhere, from_hints, "full").terms["pose"] != plain_terms["pose"]
+    with pytest.raises(ValueError, match="no stereo hints"):
+        framework_losses(net, batch, from_hints, "full")
+
+
+def test_the_hint_pyramid_keeps_a_coarse_pixel_only_where_all_its_fine_ones_have_a_hint():
+    hints = torch.full((1, 1, 4, 8), 2.0 / 8)
+    hints[0, 0, 0, 0] = float("nan")
+    hints[0, 0, 3, 7] = 0.5 / 8  # under STEREO_HINT_MIN_PX: dropped
+    fine, coarse = hint_pyramid(hints, 2)
+    assert torch.isnan(fine[0, 0, 0, 0]) and torch.isnan(fine[0, 0, 3, 7])
+    assert int(torch.isfinite(fine).sum()) == 30
+    assert coarse.shape == (1, 1, 2, 4)
+    assert torch.isnan(coarse[0, 0, 0, 0]) and torch.isnan(coarse[0, 0, 1, 3])
+    torch.testing.assert_close(coarse[0, 0, 0, 1:], torch.full((3,), 2.0 / 8))

@@ -119,6 +119,18 @@ def test_frame_store_resizes_caches_and_carries_ground_truth(tmp_path):
     np.testing.assert_array_equal(np.asarray(again.frames), np.asarray(store.frames))
 
 
+def test_frame_store_caches_drives_of_one_name_length_and_rig_apart(tmp_path):
+    """Every KITTI-format folder's sequence 00 of one rig has the same name, length and calibration."""
+    slow = ps.sequence(frames=4, width=160, height=64, step_m=0.3, name="kitti-00")
+    fast = ps.sequence(frames=4, width=160, height=64, step_m=0.6, name="kitti-00")
+    first = FrameStore.from_sequence(slow, 64, 160, cache_dir=tmp_path)
+    second = FrameStore.from_sequence(fast, 64, 160, cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("*.u8"))) == 2
+    assert not np.array_equal(np.asarray(first.frames[-1]), np.asarray(second.frames[-1]))
+    np.testing.assert_array_equal(np.asarray(second.frames),
+                                  np.asarray(FrameStore.from_sequence(fast, 64, 160).frames))
+
+
 def test_window_sampler_batches_and_augments_all_images_of_a_window_alike():
     store = FrameStore.from_sequence(ps.sequence(frames=6, width=160, height=64), 64, 160)
     sampler = WindowSampler([store], DataConfig(window=3, augment_prob=1.0), seed=1)

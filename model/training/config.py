@@ -181,6 +181,21 @@ class LossConfig(_Config):
             "DepthNet's depth: the loss or the fit?"): 3.86 % t_err on kitti-like drives against the default's
             3.75 %, and the same DepthNet error by depth range, so the pose term is not what biases DepthNet.
             Off by default.
+        stereo_hints: weight of a term beyond the paper (0 turns it off): where a classical matcher's disparity
+            (:mod:`model.training.stereo_hints`, SGBM at the source resolution) synthesises a view better than
+            DepthNet's scale-0 disparity, DepthNet's disparity at every scale (upsampled to scale 0) is pulled
+            towards it by the L1 distance of their logarithms, a relative error like the pose term's
+            sensitivity to depth, averaged over all pixels (0 where unused; after Watson et al. 2019, "depth
+            hints"). Hints under
+            ``STEREO_HINT_MIN_PX`` pixels are left out. It needs the batch's hints (the trainer matches its
+            sequences when the weight is above 0); fine-tuning turns it off.
+        pose_depth_from_hints: the pose syntheses (F2FPE's and TAPE's) and the rigid-flow terms read the depth of
+            the stereo hint wherever a pixel has one (:func:`model.training.objective.hint_pyramid` at the
+            coarser scales) and DepthNet's elsewhere; TAPE's DF-Groups keep DepthNet's (beyond the paper). With
+            the renderer's exact depth the pose term's optimum is within 0.004 deg/frame of roll and 0.1 cm of
+            forward step of the truth, with DepthNet's -0.011 and -2.3 cm (README, "Where the default's error
+            is"); the hints are the nearest thing to that depth that the stereo pair alone gives. Needs the
+            batch's hints: the trainer matches its sequences when this is on; fine-tuning turns it off.
     """
 
     alpha: float = 0.85
@@ -200,6 +215,8 @@ class LossConfig(_Config):
     far_disparity_px: float | None = Field(None, gt=0.0)
     tape_detach_inputs: bool = False
     pose_depth_detached: bool = False
+    stereo_hints: float = Field(0.0, ge=0.0)
+    pose_depth_from_hints: bool = False
 
     def pose_consistency_weight(self, ablation: str) -> float:
         if self.pose_consistency is not None:

@@ -26,6 +26,7 @@ from model.mirror import MIRROR_X, mirrored_intrinsics
 from model.sequence import StereoSequence
 from model.training.config import DataConfig
 from model.training.objective import Batch
+from model.training.stereo_hints import sequence_hints
 
 
 def resize_rgb(image: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -46,6 +47,8 @@ class FrameStore:
         calibration: the rig scaled to ``W x H``.
         frame_indices: ``(n,)`` source frame numbers.
         T_gt: ``(n-1,4,4)`` ground-truth ``T_t_t1`` between consecutive stored frames, or ``None``.
+        hints: ``(n,2,H,W)`` float16 stereo hints of the left and right views
+            (:mod:`model.training.stereo_hints`, width-normalised disparity, NaN: none), or ``None``.
     """
 
     name: str
@@ -53,21 +56,34 @@ class FrameStore:
     calibration: StereoCalibration
     frame_indices: np.ndarray
     T_gt: np.ndarray | None
+    hints: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.frames)
 
     @classmethod
     def from_sequence(cls, sequence: StereoSequence, height: int, width: int, cache_dir: str | Path | None = None,
-                      on_frame: Callable[[], None] | None = None) -> "FrameStore":
-        """Read ``sequence`` once (or reuse its cache under ``cache_dir``) at ``height x width``."""
-        calibration = sequence.calibration.scaled_to(width, height)
-        key = _cache_key(sequence, height, width)
-        data_path = meta_path = None
+                      on_frame: Callable[[], None] | None = None, with_hints: bool = False) -> "FrameStore":
+        """Read ``sequence`` once (or reuse its cache under ``cache_dir``) at ``height x width``; ``with_hints``
+        also matches every pair at the source resolution for its stereo hints (a second pass, also cached)."""
+        cached = None
         if cache_dir is not None:
-            cache = Path(cache_dir)
-            cache.mkdir(parents=True, exist_ok=True)
-            data_path, meta_path = cache / f"{key}.u8", cache / f"{key}.json"
+            Path(cache_dir).mkdir(parents=True, exist_ok=True)
+            cached = Path(cache_dir) / _cache_key(sequence, height, width)
+        store = cls._frames_of(sequence, height, width, cached, on_frame)
+        if with_hints:
+            store.hints = _hints_of(sequence, store, cached)
+        return store
+
+    @classmethod
+    def _frames_of(cls, sequence: StereoSequence, height: int, width: int, cached: Path | None,
+                   on_frame: Callable[[], None] | None) -> "FrameStore":
+        """The frames from the cache files named ``cached`` plus a suffix (written first if missing; None: no
+        cache)."""
+        calibration = sequence.calibration.scaled_to(width, height)
+        data_path = meta_path = None
+        if cached is not None:
+            data_path, meta_path = cached.with_name(cached.name + ".u8"), cached.with_name(cached.name + ".json")
             if data_path.is_file() and meta_path.is_file():
                 meta = json.loads(meta_path.read_text())
                 frames = np.memmap(data_path, np.uint8, "r", shape=tuple(meta["shape"]))
@@ -80,8 +96,38 @@ class FrameStore:
         return cls(sequence.name, frames, calibration, indices, relative_ground_truth(sequence, indices))
 
 
+def _hints_of(sequence: StereoSequence, store: FrameStore, cached: Path | None) -> np.ndarray:
+    """The stereo hints of ``store``'s frames, ``(n,2,H,W)`` float16, from (and to) the cache file named
+    ``cached`` plus a suffix when given."""
+    height, width = store.frames.shape[2:4]
+    path = None if cached is None else cached.with_name(cached.name + "-hints.npy")
+    if path is not None and path.is_file():
+        hints = np.load(path, mmap_mode="r")
+    else:
+        hints = sequence_hints(sequence, width, height)
+        if path is not None:
+            tmp = path.with_suffix(".partial")
+            with open(tmp, "wb") as f:
+                np.save(f, hints)
+            tmp.replace(path)
+    if hints.shape != (len(store), 2, height, width):
+        raise InputError(f"sequence {sequence.name!r}: {hints.shape[0]} stereo hints for {len(store)} frames")
+    return hints
+
+
 def _cache_key(sequence: StereoSequence, height: int, width: int) -> str:
-    ident = json.dumps([sequence.name, sequence.length, sequence.calibration.to_dict(), height, width], sort_keys=True)
+    """The cache name of ``sequence`` at ``width x height``. Names, lengths and rigs repeat across drives (every
+    KITTI-format folder's sequence 00 of one rig), so the key also hashes the first stereo pair's pixels and the
+    ground truth."""
+    content = hashlib.sha1()
+    first = next(iter(sequence), None)
+    if first is not None:
+        content.update(np.ascontiguousarray(first.left).tobytes())
+        content.update(np.ascontiguousarray(first.right).tobytes())
+    if sequence.ground_truth is not None:
+        content.update(np.ascontiguousarray(sequence.ground_truth.T_world_cam).tobytes())
+    ident = json.dumps([sequence.name, sequence.length, sequence.calibration.to_dict(), height, width,
+                        content.hexdigest()], sort_keys=True)
     safe = "".join(c if c.isalnum() or c in "-_" else "_" for c in (sequence.name or "sequence"))[:40]
     return f"{safe}-{width}x{height}-{hashlib.sha1(ident.encode()).hexdigest()[:12]}"
 
@@ -146,6 +192,12 @@ def mirror_window(frames: np.ndarray, K: np.ndarray, T_gt: np.ndarray | None
     return mirrored, mirrored_intrinsics(K, frames.shape[3]), None if T_gt is None else MIRROR_X @ T_gt @ MIRROR_X
 
 
+def mirror_hints(hints: np.ndarray) -> np.ndarray:
+    """The stereo hints ``(n,2,H,W)`` of a window mirrored by :func:`mirror_window`: each view's hint flipped
+    horizontally, the right view's becoming the left one's (disparities stay positive)."""
+    return np.ascontiguousarray(hints[:, ::-1, :, ::-1])
+
+
 class WindowSampler:
     """Random windows of ``config.window`` consecutive stored frames from a list of frame stores.
 
@@ -163,15 +215,18 @@ class WindowSampler:
                              code="too_few_frames")
         self.rng = np.random.default_rng(seed)
         self.has_ground_truth = all(store.T_gt is not None for store in self.stores)
+        self.has_hints = all(store.hints is not None for store in self.stores)
 
     def sample(self, batch_size: int) -> Batch:
         cfg = self.config
         picks = self.rng.integers(0, len(self.windows), size=batch_size)
-        images, Ks, baselines, gts = [], [], [], []
+        images, Ks, baselines, gts, hints = [], [], [], [], []
         for pick in picks:
             s, start = self.windows[pick]
             store = self.stores[s]
             images.append(np.asarray(store.frames[start:start + cfg.window]))
+            if self.has_hints:
+                hints.append(np.asarray(store.hints[start:start + cfg.window]))
             Ks.append(store.calibration.K)
             baselines.append(store.calibration.baseline_m)
             if self.has_ground_truth:
@@ -181,6 +236,8 @@ class WindowSampler:
                 images[i], Ks[i], T_gt = mirror_window(images[i], Ks[i], gts[i] if gts else None)
                 if gts:
                     gts[i] = T_gt
+                if hints:
+                    hints[i] = mirror_hints(hints[i])
         x = torch.from_numpy(np.stack(images)).permute(0, 1, 2, 5, 3, 4).float() / 255.0  # (B,n,2,3,H,W)
         x = self.augment(x)
         return Batch(
@@ -188,6 +245,7 @@ class WindowSampler:
             K=torch.from_numpy(np.stack(Ks)).float(),
             baseline_m=torch.tensor(baselines, dtype=torch.float32),
             T_gt=torch.from_numpy(np.stack(gts)).float() if self.has_ground_truth else None,
+            hints=torch.from_numpy(np.stack(hints)).float() if self.has_hints else None,
         )
 
     def augment(self, x: torch.Tensor) -> torch.Tensor:

@@ -31,7 +31,7 @@ import torch.nn.functional as F
 
 from model.geometry_torch import pose_vector_to_matrix, rotation_angle, se3_inverse
 from model.losses import (disparity_regularisation, edge_aware_smoothness, flow_consistency, left_right_consistency,
-                          masked_mean, photometric_error, pose_consistency)
+                          log_disparity_l1, masked_mean, photometric_error, pose_consistency)
 from model.networks.depth_net import disparity_to_depth
 from model.networks.framework import VOFramework, flow_scale_px
 from model.networks.tape import make_df_groups
@@ -48,6 +48,8 @@ class Batch:
         K: ``(B,3,3)`` intrinsics at the network input size, pixels.
         baseline_m: ``(B,)`` stereo baselines, metres.
         T_gt: ``(B,n-1,4,4)`` ground-truth ``T_t_t1`` of each pair, or ``None``.
+        hints: ``(B,n,2,H,W)`` stereo hints of the left and right views (width-normalised disparity, NaN:
+            none; :mod:`model.training.stereo_hints`), or ``None``.
     """
 
     left: torch.Tensor
@@ -55,10 +57,12 @@ class Batch:
     K: torch.Tensor
     baseline_m: torch.Tensor
     T_gt: torch.Tensor | None = None
+    hints: torch.Tensor | None = None
 
     def to(self, device: torch.device) -> "Batch":
         move = (lambda t: None if t is None else t.to(device, non_blocking=True))
-        return Batch(move(self.left), move(self.right), move(self.K), move(self.baseline_m), move(self.T_gt))
+        return Batch(move(self.left), move(self.right), move(self.K), move(self.baseline_m), move(self.T_gt),
+                     move(self.hints))
 
 
 @dataclass
@@ -169,10 +173,61 @@ def _rigid_flow_term(first_disp: torch.Tensor, measured: torch.Tensor, pose: tor
     return flow_consistency(rigid, measured, valid, norm_px)
 
 
+STEREO_HINT_MIN_PX = 1.0
+"""Stereo hints under this many pixels of disparity at the network input are left out (``LossConfig.stereo_hints``):
+a matcher reads so small a disparity with a large relative error (100 m at the ``cpu`` preset's 96x320)."""
+
+
+def hint_pyramid(hints: torch.Tensor, num_scales: int) -> list[torch.Tensor]:
+    """Stereo hints ``(P,C,H,W)`` (width-normalised, NaN: none) at ``1/2^s``, ``s = 0..num_scales-1``: hints under
+    ``STEREO_HINT_MIN_PX`` pixels at scale 0 are dropped, and a coarser pixel is the mean of its four finer
+    ones when all four have a hint (NaN otherwise)."""
+    width = hints.shape[-1]
+    known = (torch.isfinite(hints) & (hints * width >= STEREO_HINT_MIN_PX)).float()
+    value = torch.where(known > 0, hints, torch.zeros_like(hints))
+    pyramid = [torch.where(known > 0, value, torch.full_like(value, float("nan")))]
+    for _ in range(1, num_scales):
+        value, known = F.avg_pool2d(value, 2), F.avg_pool2d(known, 2)
+        known = (known >= 1.0).float()
+        pyramid.append(torch.where(known > 0, value, torch.full_like(value, float("nan"))))
+    return pyramid
+
+
+def _with_hints(disp: torch.Tensor, hint: torch.Tensor) -> torch.Tensor:
+    """``disp`` with the pixels of ``hint`` (same shape, NaN: none) that have one replaced by it."""
+    return torch.where(torch.isfinite(hint), hint, disp)
+
+
+def _stereo_hint_term(disps: list[torch.Tensor], hints: torch.Tensor, left: torch.Tensor,
+                      right: torch.Tensor) -> torch.Tensor:
+    """``LossConfig.stereo_hints``'s term: DepthNet's disparities ``disps`` (per scale ``(P,2,h,w)``) against
+    the hints ``(P,2,H,W)`` (width-normalised, NaN: none) of the scale-0 images ``left``/``right``
+    ``(P,3,H,W)``, over the pixels where the hint's stereo synthesis beats DepthNet's scale-0 one; averaged
+    over the scales and the two views."""
+    height, width = hints.shape[-2:]
+    known = torch.isfinite(hints) & (hints * width >= STEREO_HINT_MIN_PX)
+    hint = torch.where(known, hints, torch.zeros_like(hints))
+    with torch.no_grad():
+        own = disps[0].detach().float()
+        use = []
+        for view, (target, source, sign) in enumerate(((left, right, -1.0), (right, left, 1.0))):
+            errors = [photometric_error(warp_by_disparity(source, sign * d[:, view:view + 1] * width)[0], target)
+                      for d in (own, hint)]
+            use.append(known[:, view:view + 1] & (errors[1] < errors[0]))
+        use = torch.cat(use, dim=1).float()
+    total = 0.0
+    for disp in disps:
+        disp = F.interpolate(disp.float(), size=(height, width), mode="bilinear", align_corners=False)
+        total = total + (log_disparity_l1(disp[:, :1], hint[:, :1], use[:, :1])
+                         + log_disparity_l1(disp[:, 1:], hint[:, 1:], use[:, 1:])) / 2
+    return total / len(disps)
+
+
 def stereo_terms(disps: list[torch.Tensor], lefts: list[torch.Tensor], rights: list[torch.Tensor],
-                 cfg: LossConfig) -> dict[str, torch.Tensor]:
+                 cfg: LossConfig, hints: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Stereo synthesis, left-right, smoothness and regularisation terms for DepthNet outputs ``disps``
-    (per scale ``(P,2,h,w)``) of the image pyramids ``lefts``/``rights`` (same sizes), averaged over scales."""
+    (per scale ``(P,2,h,w)``) of the image pyramids ``lefts``/``rights`` (same sizes), averaged over scales;
+    with ``cfg.stereo_hints`` above 0, also the stereo-hint term of ``hints (P,2,H,W)`` (required then)."""
     stereo = lr = smooth = reg = 0.0
     for s, (disp, left, right) in enumerate(zip(disps, lefts, rights)):
         disp = disp.float()
@@ -185,13 +240,18 @@ def stereo_terms(disps: list[torch.Tensor], lefts: list[torch.Tensor], rights: l
         smooth = smooth + (edge_aware_smoothness(d_left, left) + edge_aware_smoothness(d_right, right)) / 2**s
         reg = reg + disparity_regularisation(disp)
     n = len(disps)
-    return {"stereo": stereo / n, "left_right": lr / n, "smoothness": smooth / n, "regularisation": reg / n}
+    terms = {"stereo": stereo / n, "left_right": lr / n, "smoothness": smooth / n, "regularisation": reg / n}
+    if cfg.stereo_hints > 0.0:
+        if hints is None:
+            raise ValueError("LossConfig.stereo_hints is on but the batch has no stereo hints")
+        terms["stereo_hint"] = _stereo_hint_term(disps, hints, lefts[0], rights[0])
+    return terms
 
 
 def stereo_weights(cfg: LossConfig) -> dict[str, float]:
     """The weight of each of :func:`stereo_terms`' terms in the training objective."""
     return {"stereo": 1.0, "smoothness": cfg.smoothness, "left_right": cfg.left_right,
-            "regularisation": cfg.regularisation}
+            "regularisation": cfg.regularisation, "stereo_hint": cfg.stereo_hints}
 
 
 def _pair_pyramids(frame_pyramid: list[torch.Tensor], b: int, n: int) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
@@ -218,10 +278,10 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
     disps = net.depth_net(left)[: cfg.num_scales]
     scales = len(disps)
     left_pyramid = image_pyramid(left, scales)
-    terms = stereo_terms(disps, left_pyramid, image_pyramid(right, scales), cfg)
+    hints = None if batch.hints is None else batch.hints.flatten(0, 1)
+    terms = stereo_terms(disps, left_pyramid, image_pyramid(right, scales), cfg, hints)
     weights = stereo_weights(cfg)
-    total = (weights["stereo"] * terms["stereo"] + weights["smoothness"] * terms["smoothness"]
-             + weights["left_right"] * terms["left_right"] + weights["regularisation"] * terms["regularisation"])
+    total = sum(weights[name] * value for name, value in terms.items())
     poses = None
     if stage == "full":
         fwd = b * pairs
@@ -237,7 +297,16 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
         target_disps = [torch.cat([d[:, 1:].flatten(0, 1), d[:, :-1].flatten(0, 1)]) for d in left_disps]
         if cfg.pose_depth_detached:
             target_disps = [d.detach() for d in target_disps]
-        first_disp = torch.cat([left_disps[0][:, :-1].flatten(0, 1), left_disps[0][:, 1:].flatten(0, 1)])
+        if cfg.pose_depth_from_hints:
+            if hints is None:
+                raise ValueError("LossConfig.pose_depth_from_hints is on but the batch has no stereo hints")
+            left_hints = [h.reshape(b, n, 1, *h.shape[-2:]) for h in hint_pyramid(hints[:, :1], scales)]
+            target_disps = [_with_hints(d, torch.cat([h[:, 1:].flatten(0, 1), h[:, :-1].flatten(0, 1)]))
+                            for d, h in zip(target_disps, left_hints)]
+            first_left = _with_hints(left_disps[0], left_hints[0])
+        else:
+            first_left = left_disps[0]
+        first_disp = torch.cat([first_left[:, :-1].flatten(0, 1), first_left[:, 1:].flatten(0, 1)])
         norm_px = flow_scale_px(net.config)
         terms["pose"] = _pose_synthesis(pyr0, pyr1, target_disps, torch.cat([T_fwd, T_bwd]), K_pairs, base_pairs,
                                         cfg)

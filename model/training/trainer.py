@@ -124,7 +124,8 @@ class Trainer:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         atomic_write_text(self.out_dir / CONFIG_NAME, cfg.to_json())
 
-        stores = [FrameStore.from_sequence(seq, cfg.model.height, cfg.model.width, self.cache_dir)
+        stores = [FrameStore.from_sequence(seq, cfg.model.height, cfg.model.width, self.cache_dir,
+                                           with_hints=cfg.loss.stereo_hints > 0.0 or cfg.loss.pose_depth_from_hints)
                   for seq in self.sequences]
         sampler = WindowSampler(stores, cfg.data, seed=cfg.seed)
         net = VOFramework(cfg.model).to(self.device)

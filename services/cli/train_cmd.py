@@ -75,6 +75,14 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             None, "--pose-depth-detached/--pose-trains-depth",
             help="the pose syntheses carry no gradient into DepthNet, which learns from the stereo terms "
                  "alone (default: the preset's)"),
+        stereo_hints: Optional[float] = typer.Option(
+            None, "--l-hints", min=0.0,
+            help="weight of the stereo-hint term: DepthNet pulled towards SGBM's disparity where that "
+                 "synthesises the view better (beyond the paper; 0 turns it off)"),
+        pose_depth_from_hints: Optional[bool] = typer.Option(
+            None, "--pose-depth-hints/--pose-depth-net",
+            help="the pose syntheses read the stereo hint's depth where a pixel has one, DepthNet's elsewhere "
+                 "(beyond the paper; default: the preset's)"),
         depth_only: bool = typer.Option(False, "--depth-only",
                                         help="train DepthNet alone, on the stereo terms, for every step"),
         depth_width: Optional[int] = typer.Option(
@@ -116,7 +124,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             cfg = _with_options(cfg, "loss", pose_consistency=pose_consistency, rigid_flow=rigid_flow,
                                 rigid_flow_max_px=rigid_flow_max_px, pose_in_view_only=pose_in_view_only,
                                 far_disparity_px=far_disparity_px, tape_detach_inputs=tape_detach_inputs,
-                                pose_depth_detached=pose_depth_detached)
+                                pose_depth_detached=pose_depth_detached, stereo_hints=stereo_hints,
+                                pose_depth_from_hints=pose_depth_from_hints)
             if seed is not None:
                 cfg = cfg.model_copy(update={"seed": seed})
             if weight_average is not None:
