@@ -8,7 +8,10 @@ median difference. The mirrored view is the right image flipped, as half the ``c
 windows see the world. A disparity ratio above 1 over the ranges that carry the image texture makes the
 photometric pose term prefer a shorter step (``scripts/pose_term_optimum.py``).
 
-    python scripts/depth_error_by_range.py --checkpoint default [--seed 1]
+``--hints`` reads the stereo hints (:mod:`model.training.stereo_hints`, SGBM at the rendered 188x620) in place of
+DepthNet's disparity, over the pixels that have one (``known``: their share of the pixels with a true depth).
+
+    python scripts/depth_error_by_range.py --checkpoint default [--seed 1] [--hints]
 
 Under a minute on 2 cores, most of it rendering.
 """
@@ -56,46 +59,61 @@ def true_disparity(depth_m: np.ndarray, fx_baseline: float, width: int, height: 
     return fx_baseline * cv2.resize(inverse.astype(np.float32), (width, height), interpolation=cv2.INTER_AREA)
 
 
-def sampled_drive(description: str):
-    """The command line of the depth probes (``--checkpoint``, ``--seed``, ``--frames``) and what they read:
-    ``(seed, estimator, scenario, calibration at the network size, frame indices)``, the frames every 16th
-    of the drive's moving frames away from its ends (every other pair of
+def sampled_drive(description: str, parser: argparse.ArgumentParser | None = None):
+    """The command line of the depth probes (``--checkpoint``, ``--seed``, ``--frames``, added to ``parser``
+    when given) and what they read: ``(args, estimator, scenario, calibration at the network size, frame
+    indices)``, the frames every 16th of the drive's moving frames away from its ends (every other pair of
     :func:`photometric_pitch_probe.probe_drive`)."""
     from photometric_pitch_probe import probe_drive
 
-    parser = argparse.ArgumentParser(description=description)
+    parser = parser or argparse.ArgumentParser(description=description)
     parser.add_argument("--checkpoint", default="default")
     parser.add_argument("--seed", type=int, default=1, help="held-out kitti-like seed")
     parser.add_argument("--frames", type=int, default=800)
     args = parser.parse_args()
     estimator, scenario, calib, _, pairs = probe_drive(args.checkpoint, args.seed, args.frames)
-    return args.seed, estimator, scenario, calib, pairs[::2]
+    return args, estimator, scenario, calib, pairs[::2]
 
 
 def main() -> None:
     import torch
 
     from model.inference import _network_image
+    from model.training.stereo_hints import stereo_hints
 
-    seed, estimator, scenario, calib, indices = sampled_drive(__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--hints", action="store_true", help="the stereo hints' disparity instead of DepthNet's")
+    args, estimator, scenario, calib, indices = sampled_drive(parser.description, parser)
     net, config = estimator._model()
     height, width = config.model.height, config.model.width
     fx_baseline = calib.fx * calib.baseline_m
-    print(f"kitti-like seed {seed}, {len(indices)} frames at {width}x{height} (fx * baseline "
+    source = "stereo hints" if args.hints else "DepthNet"
+    print(f"{source}, kitti-like seed {args.seed}, {len(indices)} frames at {width}x{height} (fx * baseline "
           f"{fx_baseline:.1f} px m); per range of true depth: share of pixels, median disparity ratio, "
           "median disparity error (px)")
     for kind in ("direct", "mirrored"):
-        images, truth = [], []
+        images, truth, hints = [], [], []
         for i in indices:
             frame = scenario.render(i, with_flow=False)
-            image, depth = ((frame.left, frame.depth_m) if kind == "direct"
-                            else (frame.right[:, ::-1], frame.right_depth_m[:, ::-1]))
-            images.append(_network_image(np.ascontiguousarray(image), width, height))
+            image, other, depth = ((frame.left, frame.right, frame.depth_m) if kind == "direct"
+                                   else (frame.right[:, ::-1], frame.left[:, ::-1], frame.right_depth_m[:, ::-1]))
+            image, other = np.ascontiguousarray(image), np.ascontiguousarray(other)
+            images.append(_network_image(image, width, height))
             truth.append(true_disparity(np.ascontiguousarray(depth), fx_baseline, width, height))
-        with torch.no_grad():
-            depth = estimator._metric_depth(net, torch.stack(images), calib)[:, 0].numpy()
-        rows = disparity_error_by_range(fx_baseline / depth, np.stack(truth), fx_baseline)
-        print(kind)
+            if args.hints:
+                hints.append(stereo_hints(image, other, width, height)[0] * width)
+        truth = np.stack(truth)
+        if args.hints:
+            disp = np.stack(hints)
+            known = np.isfinite(disp)
+            print(f"{kind} (known: {known[truth > 0].mean():.3f})")
+            disp, truth = np.where(known, disp, 0.0), np.where(known, truth, 0.0)
+        else:
+            with torch.no_grad():
+                depth = estimator._metric_depth(net, torch.stack(images), calib)[:, 0].numpy()
+            disp = fx_baseline / depth
+            print(kind)
+        rows = disparity_error_by_range(disp, truth, fx_baseline)
         for label, row in rows.items():
             print(f"  {label:>9}: {row['share']:.3f} {row['ratio']:.4f} {row['error_px']:+.3f}")
 

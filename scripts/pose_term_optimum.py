@@ -2,7 +2,8 @@
 
 On moving pairs of a held-out kitti-like drive (every 8th pair over 0.5 m, at the checkpoint's input size), frame
 t+1 is synthesised from frame t as the training objective's scale-0 pose term does (SSIM + L1), with the
-checkpoint's DepthNet depth of frame t+1 or the renderer's exact depth. Starting from the true step, L-BFGS moves
+checkpoint's DepthNet depth of frame t+1, the renderer's exact depth, or DepthNet's depth with the stereo hints'
+depth wherever a pixel has one (``--hint-depth``, as ``LossConfig.pose_depth_from_hints`` trains). Starting from the true step, L-BFGS moves
 each pair's pose to the term's minimum; the mean offset (Euler angles about x, y, z, i.e. pitch, yaw, roll, in
 deg/frame, and translation in m/frame) is the bias the term teaches the pose network.
 
@@ -12,7 +13,8 @@ two kinds apart learns their mean offset; one that can learns each. The printed 
 mirrored-window network keeps whatever the scene: yaw, roll and x translation biases that come from the
 scene's layout cancel in it, those that come from the rig do not.
 
-    python scripts/pose_term_optimum.py --checkpoint default --seed 1 [--far-disparity-px 1.5] [--exact-depth]
+    python scripts/pose_term_optimum.py --checkpoint default --seed 1 [--far-disparity-px 1.5]
+        [--exact-depth | --hint-depth]
 
 About a minute per variant on 2 cores after rendering the sampled frames (under a minute).
 """
@@ -28,6 +30,8 @@ from model.geometry_torch import matrix_to_euler, pose_vector_to_matrix
 from model.inference import _network_image
 from model.losses import photometric_error
 from model.mirror import mirrored_intrinsics, mirrored_motion_from_left
+from model.training.objective import hint_pyramid
+from model.training.stereo_hints import stereo_hints
 from model.warping import warp_by_pose
 
 from photometric_pitch_probe import SKY_DEPTH_M, far_field_metric_depth, probe_drive
@@ -72,35 +76,47 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=800)
     parser.add_argument("--far-disparity-px", type=float, default=None,
                         help="DepthNet pixels of smaller disparity (px at the network input) at infinity")
-    parser.add_argument("--exact-depth", action="store_true", help="the renderer's depth instead of DepthNet's")
+    depth_source = parser.add_mutually_exclusive_group()
+    depth_source.add_argument("--exact-depth", action="store_true", help="the renderer's depth instead of DepthNet's")
+    depth_source.add_argument("--hint-depth", action="store_true",
+                              help="the stereo hints' depth wherever a pixel has one, DepthNet's elsewhere")
     args = parser.parse_args()
     estimator, scenario, calib, steps, pairs = probe_drive(args.checkpoint, args.seed, args.frames)
     net, config = estimator._model()
     height, width = config.model.height, config.model.width
-    views = {"direct": ([], [], []), "mirrored": ([], [], [])}
+    views = {"direct": ([], [], [], []), "mirrored": ([], [], [], [])}
     for i in pairs:
         first, second = scenario.render(i, with_flow=False), scenario.render(i + 1, with_flow=False)
-        for kind, (a, b, depth) in (("direct", (first.left, second.left, second.depth_m)),
-                                    ("mirrored", (first.right[:, ::-1], second.right[:, ::-1],
-                                                  second.right_depth_m[:, ::-1]))):
+        for kind, (a, b, b_right, depth) in (
+                ("direct", (first.left, second.left, second.right, second.depth_m)),
+                ("mirrored", (first.right[:, ::-1], second.right[:, ::-1], second.left[:, ::-1],
+                              second.right_depth_m[:, ::-1]))):
             views[kind][0].append(_network_image(np.ascontiguousarray(a), width, height))
             views[kind][1].append(_network_image(np.ascontiguousarray(b), width, height))
             views[kind][2].append(_exact(np.ascontiguousarray(depth), width, height))
+            if args.hint_depth:
+                hint = stereo_hints(np.ascontiguousarray(b), np.ascontiguousarray(b_right), width, height)[0]
+                views[kind][3].append(hint[None])
     motions = {"direct": steps[pairs], "mirrored": mirrored_motion_from_left(steps[pairs], calib.baseline_m)}
     intrinsics = {"direct": calib.K, "mirrored": mirrored_intrinsics(calib.K, width)}
-    depth_label = "exact depth" if args.exact_depth else "DepthNet depth"
+    depth_label = ("exact depth" if args.exact_depth else
+                   "stereo hints' depth, DepthNet's elsewhere" if args.hint_depth else "DepthNet depth")
     if args.far_disparity_px is not None and not args.exact_depth:
         depth_label += f", below {args.far_disparity_px:g} px at infinity"
     print(f"{len(pairs)} pairs of kitti-like seed {args.seed}, {depth_label}; "
           "mean offset: pitch, yaw, roll (deg/frame), x, y, z (m/frame)")
     offsets = {}
-    for kind, (sources, targets, exact) in views.items():
+    for kind, (sources, targets, exact, hints) in views.items():
         source, target = torch.stack(sources), torch.stack(targets)
         if args.exact_depth:
             depth = torch.from_numpy(np.stack(exact))
         else:
             with torch.no_grad():
                 depth = estimator._metric_depth(net, target, calib)
+            if args.hint_depth:
+                hint = hint_pyramid(torch.from_numpy(np.stack(hints)), 1)[0]
+                disparity = torch.where(torch.isfinite(hint), hint * width, calib.fx * calib.baseline_m / depth)
+                depth = calib.fx * calib.baseline_m / disparity
             depth = far_field_metric_depth(depth, calib.fx * calib.baseline_m, args.far_disparity_px)
         K = torch.tensor(intrinsics[kind], dtype=torch.float32)
         T = torch.tensor(motions[kind], dtype=torch.float32)

@@ -55,7 +55,8 @@ def main() -> None:
     from depth_error_by_range import sampled_drive, true_disparity
     from model.inference import _network_image
 
-    seed, estimator, scenario, calib, indices = sampled_drive(__doc__.splitlines()[0])
+    args, estimator, scenario, calib, indices = sampled_drive(__doc__.splitlines()[0])
+    seed = args.seed
     net, config = estimator._model()
     height, width = config.model.height, config.model.width
     fx_baseline = calib.fx * calib.baseline_m

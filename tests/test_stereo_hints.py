@@ -63,7 +63,7 @@ def test_frame_stores_match_and_cache_hints_and_windows_carry_them(tmp_path):
     store = FrameStore.from_sequence(seq, 64, 160, cache_dir=tmp_path, with_hints=True)
     assert store.hints.shape == (5, 2, 64, 160) and store.hints.dtype == np.float16
     assert np.isfinite(store.hints).mean() > 0.3
-    (cached,) = tmp_path.glob("*-hints.npy")
+    (cached,) = tmp_path.glob("*-hints-v*.npy")
     again = FrameStore.from_sequence(seq, 64, 160, cache_dir=tmp_path, with_hints=True)
     assert isinstance(again.hints, np.memmap)  # read back from the cache, not matched again
     np.testing.assert_array_equal(np.asarray(again.hints), store.hints)

@@ -26,7 +26,7 @@ from model.mirror import MIRROR_X, mirrored_intrinsics
 from model.sequence import StereoSequence
 from model.training.config import DataConfig
 from model.training.objective import Batch
-from model.training.stereo_hints import sequence_hints
+from model.training.stereo_hints import HINTS_VERSION, sequence_hints
 
 
 def resize_rgb(image: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -100,7 +100,7 @@ def _hints_of(sequence: StereoSequence, store: FrameStore, cached: Path | None) 
     """The stereo hints of ``store``'s frames, ``(n,2,H,W)`` float16, from (and to) the cache file named
     ``cached`` plus a suffix when given."""
     height, width = store.frames.shape[2:4]
-    path = None if cached is None else cached.with_name(cached.name + "-hints.npy")
+    path = None if cached is None else cached.with_name(f"{cached.name}-hints-v{HINTS_VERSION}.npy")
     if path is not None and path.is_file():
         hints = np.load(path, mmap_mode="r")
     else:

@@ -30,12 +30,19 @@ kitti-like rig), rounded up to a multiple of 16 as SGBM needs."""
 BLOCK_SIZE = 3
 """SGBM's matching block, pixels (3 and 5 read the kitti-like drives alike; 3 is finer at edges)."""
 
+HINTS_VERSION = 2
+"""Bumped whenever the matching changes, so cached hints of an older matcher are not reused (2: padded border)."""
+
 FULL_COVERAGE = 0.99
 """A network pixel gets a hint only when its whole footprint in the source image has one."""
 
 
+def _num_disparities(width: int) -> int:
+    return 16 * int(np.ceil(DISPARITY_RANGE_FRACTION * width / 16))
+
+
 def _matcher(width: int) -> cv2.StereoSGBM:
-    num_disparities = 16 * int(np.ceil(DISPARITY_RANGE_FRACTION * width / 16))
+    num_disparities = _num_disparities(width)
     area = 3 * BLOCK_SIZE * BLOCK_SIZE
     return cv2.StereoSGBM_create(minDisparity=0, numDisparities=num_disparities, blockSize=BLOCK_SIZE,
                                  P1=8 * area, P2=32 * area, disp12MaxDiff=1, uniquenessRatio=10,
@@ -43,8 +50,16 @@ def _matcher(width: int) -> cv2.StereoSGBM:
 
 
 def _left_disparity_px(matcher: cv2.StereoSGBM, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-    """SGBM disparity ``(H,W)`` float32 pixels of the left image, NaN where there is none."""
-    disparity = matcher.compute(left, right).astype(np.float32) / 16.0  # SGBM returns 1/16 px fixed point
+    """SGBM disparity ``(H,W)`` float32 pixels of the left image, NaN where there is none.
+
+    SGBM leaves the image's first ``numDisparities`` columns without a disparity. Left alone, that band (a fifth
+    of the image) would have a hint in the right view and none in the left one, and mirrored training windows
+    would see it on the other side: an asymmetry the pose network can learn a yaw from. So both images are
+    padded on the left by that many black columns, and a pixel near the border matches any disparity up to its
+    own column."""
+    pad = matcher.getNumDisparities()
+    padded = [cv2.copyMakeBorder(image, 0, 0, pad, 0, cv2.BORDER_CONSTANT, value=0) for image in (left, right)]
+    disparity = matcher.compute(*padded)[:, pad:].astype(np.float32) / 16.0  # SGBM returns 1/16 px fixed point
     disparity[disparity <= 0.0] = np.nan
     return disparity
 
