@@ -114,7 +114,7 @@ def flow_consistency(rigid: torch.Tensor, measured: torch.Tensor, valid: torch.T
 
 def log_disparity_l1(disp: torch.Tensor, hint: torch.Tensor, use: torch.Tensor) -> torch.Tensor:
     """Mean over all pixels of ``use * |log disp - log hint|``: the pixels where ``use`` is 0 count as 0, so the
-    term weighs as much as the share of pixels it is used on. All ``(B,1,H,W)``; disparities positive where
+    term weighs as much as the share of pixels it is used on. All ``(B,C,H,W)``; disparities positive where
     used (any common unit); ``use`` carries no gradient (scalar)."""
     used = use.detach() > 0
     safe_hint = torch.where(used, hint, torch.ones_like(hint))

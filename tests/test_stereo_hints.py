@@ -9,15 +9,14 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from typer.testing import CliRunner
 
 from model.synthetic import make_scenario
 from model.training.config import DataConfig, LossConfig, TrainConfig
 from model.training.data import FrameStore, WindowSampler
 from model.training.objective import STEREO_HINT_MIN_PX, stereo_terms
 from model.training.stereo_hints import stereo_hints
-from services.cli import build_app
 from tests import plane_scene as ps
+from tests.test_training import train_depth_only_on_the_plane
 
 
 @pytest.fixture(scope="module")
@@ -111,14 +110,7 @@ def test_the_hint_term_pulls_depth_net_only_where_the_hint_synthesises_better():
 
 
 def test_train_cli_trains_with_stereo_hints(tmp_path):
-    from model.data.folder import write_folder_sequence
-
-    data = write_folder_sequence(ps.sequence(frames=4, width=160, height=64), tmp_path / "plane")
-    out = tmp_path / "run"
-    result = CliRunner().invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--steps", "2",
-                                              "--out", str(out), "--size", "64x160", "--depth-only",
-                                              "--l-hints", "0.5", "-q"])
-    assert result.exit_code == 0, result.output
+    out = train_depth_only_on_the_plane(tmp_path, "--l-hints", "0.5")
     assert TrainConfig.from_json((out / "config.json").read_text()).loss.stereo_hints == 0.5
     rows = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     assert all(np.isfinite(row["stereo_hint"]) and row["stereo_hint"] > 0 for row in rows)

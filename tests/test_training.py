@@ -313,15 +313,22 @@ def test_train_cli_on_a_folder_sequence(tmp_path):
     assert bad.exit_code == 2 and "error:" in bad.output
 
 
-def test_train_cli_depth_only_with_a_wider_depth_net(tmp_path):
+def train_depth_only_on_the_plane(tmp_path, *options: str):
+    """``tgvo train`` of the ``cpu`` preset at 64x160, DepthNet only, 2 steps on a 4-frame plane drive written
+    as a folder sequence, with ``options`` added; returns the run's folder."""
     from model.data.folder import write_folder_sequence
 
     data = write_folder_sequence(ps.sequence(frames=4, width=160, height=64), tmp_path / "plane")
     out = tmp_path / "run"
     result = CliRunner().invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--steps", "2",
-                                              "--out", str(out), "--size", "64x160", "--depth-only",
-                                              "--depth-width", "32", "-q"])
+                                              "--out", str(out), "--size", "64x160", "--depth-only", *options,
+                                              "-q"])
     assert result.exit_code == 0, result.output
+    return out
+
+
+def test_train_cli_depth_only_with_a_wider_depth_net(tmp_path):
+    out = train_depth_only_on_the_plane(tmp_path, "--depth-width", "32")
     config = TrainConfig.from_json((out / "config.json").read_text())
     assert config.depth_fraction == 1.0
     assert config.model.depth.encoder_width == 32 and preset("cpu").model.depth.encoder_width == 16

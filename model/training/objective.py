@@ -205,8 +205,9 @@ def _stereo_hint_term(disps: list[torch.Tensor], hints: torch.Tensor, left: torc
     ``(P,3,H,W)``, over the pixels where the hint's stereo synthesis beats DepthNet's scale-0 one; averaged
     over the scales and the two views."""
     height, width = hints.shape[-2:]
-    known = torch.isfinite(hints) & (hints * width >= STEREO_HINT_MIN_PX)
-    hint = torch.where(known, hints, torch.zeros_like(hints))
+    (hint,) = hint_pyramid(hints, 1)
+    known = torch.isfinite(hint)
+    hint = torch.where(known, hint, torch.zeros_like(hint))
     with torch.no_grad():
         own = disps[0].detach().float()
         use = []
@@ -218,8 +219,7 @@ def _stereo_hint_term(disps: list[torch.Tensor], hints: torch.Tensor, left: torc
     total = 0.0
     for disp in disps:
         disp = F.interpolate(disp.float(), size=(height, width), mode="bilinear", align_corners=False)
-        total = total + (log_disparity_l1(disp[:, :1], hint[:, :1], use[:, :1])
-                         + log_disparity_l1(disp[:, 1:], hint[:, 1:], use[:, 1:])) / 2
+        total = total + log_disparity_l1(disp, hint, use)  # both views weigh alike: same pixel count
     return total / len(disps)
 
 
