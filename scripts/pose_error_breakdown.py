@@ -17,7 +17,10 @@ F2FPE steps ``T_t_t1`` are compared with the ground truth's, frame by frame, on 
   (``yaw_only``: what the yaw errors alone cost), with only the roll replaced by the truth (``true_roll``)
   and with every step's length replaced by the true one, its rotation and direction kept (``true_lengths``).
 
-    python scripts/pose_error_breakdown.py --checkpoint default --seeds 1,3,4
+``--mirror-average`` reads each step as the mean of the network's readings of the pair and of the mirrored pair
+(``LearnedEstimator(mirror_average=True)``): a bias that flips sign between them cancels in it.
+
+    python scripts/pose_error_breakdown.py --checkpoint default --seeds 1,3,4 [--mirror-average]
 
 The numbers are diagnostics for the README's accuracy section; they need the renderer's ground truth.
 """
@@ -100,6 +103,7 @@ def main() -> None:
     parser.add_argument("--seeds", default="1,3,4", help="held-out kitti-like seeds")
     parser.add_argument("--frames", type=int, default=800)
     parser.add_argument("--cache-dir", type=Path, default=Path("/tmp/tgvo-cache"))
+    parser.add_argument("--mirror-average", action="store_true", help="average with the mirrored pairs' reading")
     args = parser.parse_args()
     checkpoint = default_checkpoint_resolver(args.checkpoint)
     native = preset_calibration("kitti-like")
@@ -108,13 +112,13 @@ def main() -> None:
     for seed in (int(s) for s in args.seeds.split(",")):
         sequence = cached_synthetic_sequence(args.cache_dir, "kitti-like", seed, args.frames, size, stops="auto",
                                              workers=2)
-        result = LearnedEstimator(checkpoint, device="cpu").estimate(sequence)
+        result = LearnedEstimator(checkpoint, device="cpu", mirror_average=args.mirror_average).estimate(sequence)
         rows[f"kitti-like seed {seed}"] = breakdown(sequence.ground_truth, result.trajectory)
         print(json.dumps({f"kitti-like seed {seed}": rows[f"kitti-like seed {seed}"]}), flush=True)
     means = {f"mean_{key}": np.mean([r[key] for r in rows.values()], axis=0).round(4).tolist()
              for key in ("bias_deg_per_frame", "roll_per_m_deg", "t_err_r_err", "true_rotations", "true_roll",
                          "true_lengths")}
-    print(json.dumps({"checkpoint": str(checkpoint), **means}))
+    print(json.dumps({"checkpoint": str(checkpoint), "mirror_average": args.mirror_average, **means}))
 
 
 if __name__ == "__main__":
