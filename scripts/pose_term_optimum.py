@@ -7,6 +7,9 @@ depth wherever a pixel has one (``--hint-depth``, as ``LossConfig.pose_depth_fro
 each pair's pose to the term's minimum; the mean offset (Euler angles about x, y, z, i.e. pitch, yaw, roll, in
 deg/frame, and translation in m/frame) is the bias the term teaches the pose network.
 
+``--hinted-pixels-only`` leaves out the pixels that have no hint and are not in the far field (the left border
+of a left view, where the right camera does not see, and the occluded strips left of foreground objects).
+
 ``--term rigid-flow`` searches the rigid-flow term instead (``LossConfig.rigid_flow``): the end-point distance
 between the rigid flow of frame t's depth under the pose and the checkpoint's IFG (DIS) flow from t to t+1.
 
@@ -17,7 +20,7 @@ mirrored-window network keeps whatever the scene: yaw, roll and x translation bi
 scene's layout cancel in it, those that come from the rig do not.
 
     python scripts/pose_term_optimum.py --checkpoint default --seed 1 [--far-disparity-px 1.5]
-        [--exact-depth | --hint-depth] [--term rigid-flow]
+        [--exact-depth | --hint-depth [--hinted-pixels-only]] [--term rigid-flow]
 
 About a minute per variant on 2 cores after rendering the sampled frames (under a minute).
 """
@@ -64,26 +67,32 @@ def _optimum(per_pair_loss, T_source_target: torch.Tensor) -> torch.Tensor:
 
 
 def term_optimum(source: torch.Tensor, target: torch.Tensor, target_depth: torch.Tensor,
-                 T_source_target: torch.Tensor, K: torch.Tensor, alpha: float) -> torch.Tensor:
+                 T_source_target: torch.Tensor, K: torch.Tensor, alpha: float,
+                 used: torch.Tensor | None = None) -> torch.Tensor:
     """:func:`_optimum` of the synthesis error of ``target (P,3,H,W)`` from ``source`` with ``target_depth
-    (P,1,H,W)`` metres; ``K (3,3)`` pixels."""
+    (P,1,H,W)`` metres; ``K (3,3)`` pixels; over the pixels of ``used (P,1,H,W)`` (None: all)."""
     K = K.expand(len(source), 3, 3)
+    weight = torch.ones_like(target_depth) if used is None else used.to(target_depth.dtype)
 
     def loss(T: torch.Tensor) -> torch.Tensor:
         synthesised, _ = warp_by_pose(source, target_depth, T, K)
-        return photometric_error(synthesised, target, alpha).mean(dim=(1, 2, 3))
+        error = photometric_error(synthesised, target, alpha) * weight
+        return error.sum(dim=(1, 2, 3)) / weight.sum(dim=(1, 2, 3)).clamp_min(1.0)
 
     return _optimum(loss, T_source_target)
 
 
 def rigid_flow_optimum(source_depth: torch.Tensor, measured: torch.Tensor, T_source_target: torch.Tensor,
-                       K: torch.Tensor, norm_px: float) -> torch.Tensor:
+                       K: torch.Tensor, norm_px: float, used: torch.Tensor | None = None) -> torch.Tensor:
     """:func:`_optimum` of the rigid-flow term: ``source_depth (P,1,H,W)`` metres of each pair's first frame,
-    ``measured (P,2,H,W)`` its flow to the second in pixels, ``K (3,3)`` pixels, ``norm_px`` pixels."""
+    ``measured (P,2,H,W)`` its flow to the second in pixels, ``K (3,3)`` pixels, ``norm_px`` pixels; over the
+    pixels of ``used (P,1,H,W)`` (None: all)."""
     K = K.expand(len(source_depth), 3, 3)
 
     def loss(T: torch.Tensor) -> torch.Tensor:
         rigid, valid = rigid_flow(source_depth, torch.linalg.inv(T), K)
+        if used is not None:
+            valid = valid * used.to(valid.dtype)
         return torch.stack([flow_consistency(rigid[p:p + 1], measured[p:p + 1], valid[p:p + 1], norm_px)
                             for p in range(len(T))])
 
@@ -108,6 +117,8 @@ def main() -> None:
     depth_source.add_argument("--exact-depth", action="store_true", help="the renderer's depth instead of DepthNet's")
     depth_source.add_argument("--hint-depth", action="store_true",
                               help="the stereo hints' depth wherever a pixel has one, DepthNet's elsewhere")
+    parser.add_argument("--hinted-pixels-only", action="store_true",
+                        help="with --hint-depth: leave out the pixels without a hint, save the far field")
     parser.add_argument("--term", choices=("pose", "rigid-flow"), default="pose",
                         help="the photometric pose term, or the rigid-flow term against the IFG's flow")
     args = parser.parse_args()
@@ -137,6 +148,10 @@ def main() -> None:
                    "stereo hints' depth, DepthNet's elsewhere" if args.hint_depth else "DepthNet depth")
     if args.far_disparity_px is not None and not args.exact_depth:
         depth_label += f", below {args.far_disparity_px:g} px at infinity"
+    if args.hinted_pixels_only:
+        if not args.hint_depth:
+            parser.error("--hinted-pixels-only needs --hint-depth")
+        depth_label += ", unhinted nearer pixels left out"
     ifg = DISFlow(config.model.ifg.dis_preset, config.model.ifg.dis_upsample, config.model.ifg.dis_passes)
     term_label = f"rigid-flow term ({ifg.passes} DIS pass(es))" if rigid else "pose term"
     print(f"{len(pairs)} pairs of kitti-like seed {args.seed}, {term_label}, {depth_label}; "
@@ -144,6 +159,7 @@ def main() -> None:
     offsets = {}
     for kind, (sources, targets, exact, hints) in views.items():
         source, target = torch.stack(sources), torch.stack(targets)
+        used = None
         if args.exact_depth:
             depth = torch.from_numpy(np.stack(exact))
         else:
@@ -153,15 +169,18 @@ def main() -> None:
                 hint = hint_pyramid(torch.from_numpy(np.stack(hints)), 1)[0]
                 disparity = torch.where(torch.isfinite(hint), hint * width, calib.fx * calib.baseline_m / depth)
                 depth = calib.fx * calib.baseline_m / disparity
+                if args.hinted_pixels_only:
+                    far = disparity < (args.far_disparity_px if args.far_disparity_px is not None else 0.0)
+                    used = torch.isfinite(hint) | far
             depth = far_field_metric_depth(depth, calib.fx * calib.baseline_m, args.far_disparity_px)
         K = torch.tensor(intrinsics[kind], dtype=torch.float32)
         T = torch.tensor(motions[kind], dtype=torch.float32)
         if rigid:
             with torch.no_grad():
                 measured = ifg(source, target)
-            offset = rigid_flow_optimum(depth, measured, T, K, flow_scale_px(config.model)).mean(dim=0).numpy()
+            offset = rigid_flow_optimum(depth, measured, T, K, flow_scale_px(config.model), used).mean(dim=0).numpy()
         else:
-            offset = term_optimum(source, target, depth, T, K, config.loss.alpha).mean(dim=0).numpy()
+            offset = term_optimum(source, target, depth, T, K, config.loss.alpha, used).mean(dim=0).numpy()
         offsets[kind] = np.concatenate([np.degrees(offset[:3]), offset[3:]])
         print(f"{kind:>9}: " + " ".join(f"{v:+.4f}" for v in offsets[kind]))
     mean = (offsets["direct"] + offsets["mirrored"]) / 2

@@ -22,9 +22,9 @@ from model.networks.pwc_net import PWCNet, correlation
 from model.networks.resnet import ResNetEncoder
 from model.networks.tape import TAPE
 from model.synthetic import make_scenario
-from model.training.config import DepthNetConfig, IFGConfig, ModelConfig, PoseNetConfig, TAPEConfig, preset
+from model.training.config import DepthNetConfig, IFGConfig, LossConfig, ModelConfig, PoseNetConfig, TAPEConfig, preset
 from model.training.data import resize_rgb
-from model.training.objective import Batch, framework_losses, hint_pyramid
+from model.training.objective import Batch, framework_losses, hint_pyramid, hinted_or_far
 from services.cli import build_app
 
 SIZES = [(64, 160), (96, 224)]
@@ -405,6 +405,36 @@ def test_pose_depth_from_hints_reads_the_hints_where_they_exist():
     assert framework_losses(net, everywhere, from_hints, "full").terms["pose"] != plain_terms["pose"]
     with pytest.raises(ValueError, match="no stereo hints"):
         framework_losses(net, batch, from_hints, "full")
+
+
+def test_pose_hinted_pixels_only_leaves_out_the_unhinted_pixels_short_of_the_far_field():
+    """With a hint everywhere the option changes nothing; with none, the pose and rigid-flow terms are taken
+    over the far field alone; the option needs the hints' depth."""
+    cfg = tiny_model_config(tape=False)
+    batch = _window_batch(cfg)
+    everywhere = dataclasses.replace(batch, hints=torch.full((1, 3, 2, cfg.height, cfg.width), 4.0 / cfg.width))
+    nowhere = dataclasses.replace(batch, hints=torch.full_like(everywhere.hints, float("nan")))
+    torch.manual_seed(0)
+    net = VOFramework(cfg).train()
+    from_hints = preset("cpu").loss.model_copy(update={"pose_depth_from_hints": True})
+    hinted_only = from_hints.model_copy(update={"pose_hinted_pixels_only": True})
+    runs = {}
+    for name, data, loss_cfg in (("hints", everywhere, from_hints), ("hinted only", everywhere, hinted_only),
+                                 ("no hints", nowhere, from_hints), ("no hints, hinted only", nowhere, hinted_only)):
+        torch.manual_seed(1)
+        runs[name] = framework_losses(net, data, loss_cfg, "full").terms
+    assert runs["hinted only"] == runs["hints"]
+    for term in ("pose", "rigid_flow"):
+        assert runs["no hints, hinted only"][term] != runs["no hints"][term]
+    with pytest.raises(ValueError, match="needs loss.pose_depth_from_hints"):
+        LossConfig(pose_hinted_pixels_only=True)
+
+
+def testhinted_or_far_keeps_hinted_pixels_and_the_far_field():
+    disp = torch.tensor([[[[0.5, 3.0, 3.0, 0.5]]]]) / 320
+    hint = torch.tensor([[[[float("nan"), float("nan"), 3.1, 0.6]]]]) / 320
+    assert hinted_or_far(disp, hint, 1.5 / 320).tolist() == [[[[True, False, True, True]]]]
+    assert hinted_or_far(disp, hint, None).tolist() == [[[[False, False, True, True]]]]
 
 
 def test_the_hint_pyramid_keeps_a_coarse_pixel_only_where_all_its_fine_ones_have_a_hint():

@@ -196,6 +196,12 @@ class LossConfig(_Config):
             forward step of the truth, with DepthNet's -0.011 and -2.3 cm (README, "Where the default's error
             is"); the hints are the nearest thing to that depth that the stereo pair alone gives. Needs the
             batch's hints: the trainer matches its sequences when this is on; fine-tuning turns it off.
+        pose_hinted_pixels_only: with ``pose_depth_from_hints``, the pose syntheses and the rigid-flow terms
+            leave out the pixels that have no hint and are nearer than the far field (``far_disparity_px``),
+            instead of reading DepthNet's depth there. Most such pixels lie along a left view's left border,
+            where the right camera does not see (a third of the left tenth of a kitti-like view), and
+            mirrored windows put them on the same side again, so DepthNet's error there is a bias of the rig
+            that mirroring does not cancel (beyond the paper; off by default).
     """
 
     alpha: float = 0.85
@@ -217,6 +223,13 @@ class LossConfig(_Config):
     pose_depth_detached: bool = False
     stereo_hints: float = Field(0.0, ge=0.0)
     pose_depth_from_hints: bool = False
+    pose_hinted_pixels_only: bool = False
+
+    @model_validator(mode="after")
+    def _check(self) -> "LossConfig":
+        if self.pose_hinted_pixels_only and not self.pose_depth_from_hints:
+            raise ValueError("loss.pose_hinted_pixels_only needs loss.pose_depth_from_hints")
+        return self
 
     def pose_consistency_weight(self, ablation: str) -> float:
         if self.pose_consistency is not None:

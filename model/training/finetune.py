@@ -111,7 +111,8 @@ DEFAULT_DEPTH_FRACTION = 2.0 / 3.0
 LR_HALVINGS = 2
 """Each fine-tuning stage's rate halves once, at its middle (``StagedSchedule`` with 2 periods)."""
 
-FINETUNE_LOSS_OVERRIDES = {"rigid_flow": 0.0, "stereo_hints": 0.0, "pose_depth_from_hints": False}
+FINETUNE_LOSS_OVERRIDES = {"rigid_flow": 0.0, "stereo_hints": 0.0, "pose_depth_from_hints": False,
+                           "pose_hinted_pixels_only": False}
 """Changes to the checkpoint's :class:`~model.training.config.LossConfig` while fine-tuning (module docstring);
 the saved checkpoint keeps the source's config, and ``info["loss_overrides"]`` records these."""
 

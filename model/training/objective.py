@@ -130,11 +130,12 @@ def _far_disparity(cfg: LossConfig, width: int) -> float | None:
 
 def _pose_synthesis(sources: list[torch.Tensor], targets: list[torch.Tensor], target_disps: list[torch.Tensor],
                     T_source_target: torch.Tensor, K: torch.Tensor, baseline_m: torch.Tensor,
-                    cfg: LossConfig) -> torch.Tensor:
+                    cfg: LossConfig, used: list[torch.Tensor] | None = None) -> torch.Tensor:
     """Pose synthesis term of the targets from the sources, averaged over the scales.
 
     ``sources``/``targets``: image pyramids (``(P,3,H/2^s,W/2^s)`` per scale); ``target_disps``: the
-    target's left disparity ``(P,1,H/2^s,W/2^s)`` per scale; ``T_source_target (P,4,4)``; ``K`` at scale 0.
+    target's left disparity ``(P,1,H/2^s,W/2^s)`` per scale; ``T_source_target (P,4,4)``; ``K`` at scale 0;
+    ``used``: per scale, the target pixels the term is taken over (``(P,1,h,w)`` bool; None: all).
     """
     total = 0.0
     far_disp = _far_disparity(cfg, sources[0].shape[-1])
@@ -142,7 +143,10 @@ def _pose_synthesis(sources: list[torch.Tensor], targets: list[torch.Tensor], ta
         K_s = scale_intrinsics(K, 0.5**s)
         depth = _warp_depth(disp, K_s[:, 0, 0], baseline_m, far_disp)
         synthesised, valid = warp_by_pose(source, depth, T_source_target, K_s)
-        total = total + synthesis_error(synthesised, target, source, cfg, valid if cfg.pose_in_view_only else None)
+        mask = valid if cfg.pose_in_view_only else None
+        if used is not None:
+            mask = used[s].to(valid.dtype) if mask is None else mask * used[s].to(valid.dtype)
+        total = total + synthesis_error(synthesised, target, source, cfg, mask)
     return total / len(target_disps)
 
 
@@ -157,19 +161,23 @@ def _flow_synthesis(flows: list[torch.Tensor], img0: list[torch.Tensor], img1: l
 
 
 def _rigid_flow_term(first_disp: torch.Tensor, measured: torch.Tensor, pose: torch.Tensor, K: torch.Tensor,
-                     baseline_m: torch.Tensor, norm_px: float, cfg: LossConfig) -> torch.Tensor:
+                     baseline_m: torch.Tensor, norm_px: float, cfg: LossConfig,
+                     used: torch.Tensor | None = None) -> torch.Tensor:
     """``LossConfig.rigid_flow``'s term for ``R`` directed pairs.
 
     ``first_disp (R,1,H,W)`` scale-0 disparity of each pair's first frame (detached here); ``measured
     (R,2,H,W)`` each pair's flow ``F_{first->second}``; ``pose (R,6)`` each pair's ``T_first_second``;
     ``K (R,3,3)``, ``baseline_m (R,)``; ``cfg.rigid_flow_max_px``: pixels whose rigid flow is longer are left out
-    (None: none); ``cfg.far_disparity_px``: far-field pixels move by the rotation alone.
+    (None: none); ``cfg.far_disparity_px``: far-field pixels move by the rotation alone; ``used (R,1,H,W)``
+    bool: the first-frame pixels the term is taken over (None: all).
     """
     first_disp = first_disp.detach()
     depth = _warp_depth(first_disp, K[:, 0, 0], baseline_m, _far_disparity(cfg, first_disp.shape[-1]))
     rigid, valid = rigid_flow(depth, se3_inverse(pose_vector_to_matrix(pose)), K)
     if cfg.rigid_flow_max_px is not None:
         valid = valid * (rigid.detach().norm(dim=1, keepdim=True) <= cfg.rigid_flow_max_px).to(valid.dtype)
+    if used is not None:
+        valid = valid * used.to(valid.dtype)
     return flow_consistency(rigid, measured, valid, norm_px)
 
 
@@ -196,6 +204,13 @@ def hint_pyramid(hints: torch.Tensor, num_scales: int) -> list[torch.Tensor]:
 def _with_hints(disp: torch.Tensor, hint: torch.Tensor) -> torch.Tensor:
     """``disp`` with the pixels of ``hint`` (same shape, NaN: none) that have one replaced by it."""
     return torch.where(torch.isfinite(hint), hint, disp)
+
+
+def hinted_or_far(disp: torch.Tensor, hint: torch.Tensor, far_disp: float | None) -> torch.Tensor:
+    """``LossConfig.pose_hinted_pixels_only``'s pixels: bool, same shape as the width-normalised ``disp`` and
+    ``hint`` (NaN: none), True where there is a hint or ``disp`` is below ``far_disp`` (None: no far field)."""
+    hinted = torch.isfinite(hint)
+    return hinted if far_disp is None else hinted | (disp.detach() < far_disp)
 
 
 def _stereo_hint_term(disps: list[torch.Tensor], hints: torch.Tensor, left: torch.Tensor,
@@ -283,6 +298,7 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
     weights = stereo_weights(cfg)
     total = sum(weights[name] * value for name, value in terms.items())
     poses = None
+    pose_used = first_used = None  # LossConfig.pose_hinted_pixels_only's pixels
     if stage == "full":
         fwd = b * pairs
         pyr0, pyr1 = _pair_pyramids(left_pyramid, b, n)  # directed pairs: forward (t, t+1) then backward
@@ -301,15 +317,20 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
             if hints is None:
                 raise ValueError("LossConfig.pose_depth_from_hints is on but the batch has no stereo hints")
             left_hints = [h.reshape(b, n, 1, *h.shape[-2:]) for h in hint_pyramid(hints[:, :1], scales)]
-            target_disps = [_with_hints(d, torch.cat([h[:, 1:].flatten(0, 1), h[:, :-1].flatten(0, 1)]))
-                            for d, h in zip(target_disps, left_hints)]
+            target_hints = [torch.cat([h[:, 1:].flatten(0, 1), h[:, :-1].flatten(0, 1)]) for h in left_hints]
+            if cfg.pose_hinted_pixels_only:
+                far_disp = _far_disparity(cfg, w)
+                pose_used = [hinted_or_far(d, h, far_disp) for d, h in zip(target_disps, target_hints)]
+                first_used = hinted_or_far(left_disps[0], left_hints[0], far_disp)
+                first_used = torch.cat([first_used[:, :-1].flatten(0, 1), first_used[:, 1:].flatten(0, 1)])
+            target_disps = [_with_hints(d, h) for d, h in zip(target_disps, target_hints)]
             first_left = _with_hints(left_disps[0], left_hints[0])
         else:
             first_left = left_disps[0]
         first_disp = torch.cat([first_left[:, :-1].flatten(0, 1), first_left[:, 1:].flatten(0, 1)])
         norm_px = flow_scale_px(net.config)
         terms["pose"] = _pose_synthesis(pyr0, pyr1, target_disps, torch.cat([T_fwd, T_bwd]), K_pairs, base_pairs,
-                                        cfg)
+                                        cfg, pose_used)
         total = total + terms["pose"]
         flow_targets, flow_sources = [p[:run] for p in pyr0], [p[:run] for p in pyr1]
         if out.flows is not None:
@@ -317,7 +338,8 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
             total = total + terms["flow"]
         if cfg.rigid_flow > 0.0 and out.initial_flow is not None:
             terms["rigid_flow"] = _rigid_flow_term(first_disp[:run], out.initial_flow.detach(), out.pose[:run].float(),
-                                                   K_pairs[:run], base_pairs[:run], norm_px, cfg)
+                                                   K_pairs[:run], base_pairs[:run], norm_px, cfg,
+                                                   None if first_used is None else first_used[:run])
             total = total + cfg.rigid_flow * terms["rigid_flow"]
         if out.initial_flow is not None and out.initial_flow.requires_grad:
             terms["initial_flow"] = _flow_synthesis([out.initial_flow], flow_targets, flow_sources, cfg)
@@ -336,14 +358,15 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
             if cfg.rigid_flow > 0.0 and cfg.rigid_flow_tape and out.initial_flow is not None:
                 terms["tape_rigid_flow"] = _rigid_flow_term(first_disp[:fwd], out.initial_flow[:fwd].detach(),
                                                             tape_poses.flatten(0, 1), K_pairs[:fwd],
-                                                            base_pairs[:fwd], norm_px, cfg)
+                                                            base_pairs[:fwd], norm_px, cfg,
+                                                            None if first_used is None else first_used[:fwd])
                 total = total + cfg.rigid_flow * terms["tape_rigid_flow"]
             if cfg.tape_synthesis:
                 T_tape = pose_vector_to_matrix(tape_poses.flatten(0, 1))
                 tape_disps = [t[:fwd].detach() if cfg.tape_detach_inputs else t[:fwd] for t in target_disps]
                 terms["tape_pose"] = _pose_synthesis([p[:fwd] for p in pyr0], [p[:fwd] for p in pyr1],
-                                                     tape_disps, T_tape, K_pairs[:fwd],
-                                                     base_pairs[:fwd], cfg)
+                                                     tape_disps, T_tape, K_pairs[:fwd], base_pairs[:fwd], cfg,
+                                                     None if pose_used is None else [u[:fwd] for u in pose_used])
                 total = total + terms["tape_pose"]
         poses = poses.detach()
     terms = {k: float(v.detach()) for k, v in terms.items()}
