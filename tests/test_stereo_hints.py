@@ -9,12 +9,14 @@ import cv2
 import numpy as np
 import pytest
 import torch
+from typer.testing import CliRunner
 
 from model.synthetic import make_scenario
 from model.training.config import DataConfig, LossConfig, TrainConfig
 from model.training.data import FrameStore, WindowSampler
 from model.training.objective import STEREO_HINT_MIN_PX, stereo_terms
 from model.training.stereo_hints import stereo_hints
+from services.cli import build_app
 from tests import plane_scene as ps
 from tests.test_training import train_depth_only_on_the_plane
 
@@ -110,7 +112,15 @@ def test_the_hint_term_pulls_depth_net_only_where_the_hint_synthesises_better():
 
 
 def test_train_cli_trains_with_stereo_hints(tmp_path):
-    out = train_depth_only_on_the_plane(tmp_path, "--l-hints", "0.5")
-    assert TrainConfig.from_json((out / "config.json").read_text()).loss.stereo_hints == 0.5
+    out = train_depth_only_on_the_plane(tmp_path, "--l-hints", "0.5", "--pose-depth-hints", "--pose-hinted-only")
+    loss = TrainConfig.from_json((out / "config.json").read_text()).loss
+    assert (loss.stereo_hints, loss.pose_depth_from_hints, loss.pose_hinted_pixels_only) == (0.5, True, True)
     rows = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     assert all(np.isfinite(row["stereo_hint"]) and row["stereo_hint"] > 0 for row in rows)
+
+
+def test_train_cli_refuses_hinted_pixels_only_without_the_hints_depth(tmp_path):
+    result = CliRunner().invoke(build_app(), ["train", "--config", "cpu", "--data", "synthetic:kitti-like:frames=4",
+                                              "--out", str(tmp_path / "run"), "--pose-hinted-only", "-q"])
+    assert result.exit_code == 2
+    assert "pose_hinted_pixels_only needs loss.pose_depth_from_hints" in result.output

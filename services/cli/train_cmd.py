@@ -83,6 +83,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             None, "--pose-depth-hints/--pose-depth-net",
             help="the pose syntheses read the stereo hint's depth where a pixel has one, DepthNet's elsewhere "
                  "(beyond the paper; default: the preset's)"),
+        pose_hinted_pixels_only: Optional[bool] = typer.Option(
+            None, "--pose-hinted-only/--pose-unhinted-too",
+            help="with --pose-depth-hints, the pose syntheses and the rigid-flow term leave out the pixels that "
+                 "have no hint and are nearer than the far field (beyond the paper; default: the preset's)"),
         depth_only: bool = typer.Option(False, "--depth-only",
                                         help="train DepthNet alone, on the stereo terms, for every step"),
         depth_width: Optional[int] = typer.Option(
@@ -125,7 +129,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                                 rigid_flow_max_px=rigid_flow_max_px, pose_in_view_only=pose_in_view_only,
                                 far_disparity_px=far_disparity_px, tape_detach_inputs=tape_detach_inputs,
                                 pose_depth_detached=pose_depth_detached, stereo_hints=stereo_hints,
-                                pose_depth_from_hints=pose_depth_from_hints)
+                                pose_depth_from_hints=pose_depth_from_hints,
+                                pose_hinted_pixels_only=pose_hinted_pixels_only)
             if seed is not None:
                 cfg = cfg.model_copy(update={"seed": seed})
             if weight_average is not None:
