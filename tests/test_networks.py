@@ -381,15 +381,21 @@ def test_pose_depth_detached_leaves_depth_net_to_the_stereo_terms():
     torch.testing.assert_close(detached[pose_head], joint[pose_head])  # the pose learns as before
 
 
-def test_pose_depth_from_hints_reads_the_hints_where_they_exist():
-    """With a hint at every pixel the pose syntheses read no DepthNet depth (DepthNet's gradient is the stereo
-    terms' alone) and the pose term changes; with no hint anywhere everything is as without the option."""
+def _net_and_hinted_batches() -> tuple[VOFramework, Batch, Batch, Batch]:
+    """A tiny no-TAPE framework (seed 0) and one window batch three ways: without hints, with a 4 px hint at
+    every pixel of both views, and with hints that are all NaN (none)."""
     cfg = tiny_model_config(tape=False)
     batch = _window_batch(cfg)
     everywhere = dataclasses.replace(batch, hints=torch.full((1, 3, 2, cfg.height, cfg.width), 4.0 / cfg.width))
     nowhere = dataclasses.replace(batch, hints=torch.full_like(everywhere.hints, float("nan")))
     torch.manual_seed(0)
-    net = VOFramework(cfg).train()
+    return VOFramework(cfg).train(), batch, everywhere, nowhere
+
+
+def test_pose_depth_from_hints_reads_the_hints_where_they_exist():
+    """With a hint at every pixel the pose syntheses read no DepthNet depth (DepthNet's gradient is the stereo
+    terms' alone) and the pose term changes; with no hint anywhere everything is as without the option."""
+    net, batch, everywhere, nowhere = _net_and_hinted_batches()
     loss_cfg = preset("cpu").loss
     from_hints = loss_cfg.model_copy(update={"pose_depth_from_hints": True})
     stereo_only = _parameter_gradients(net, batch, loss_cfg, "depth")
@@ -410,12 +416,7 @@ def test_pose_depth_from_hints_reads_the_hints_where_they_exist():
 def test_pose_hinted_pixels_only_leaves_out_the_unhinted_pixels_short_of_the_far_field():
     """With a hint everywhere the option changes nothing; with none, the pose and rigid-flow terms are taken
     over the far field alone; the option needs the hints' depth."""
-    cfg = tiny_model_config(tape=False)
-    batch = _window_batch(cfg)
-    everywhere = dataclasses.replace(batch, hints=torch.full((1, 3, 2, cfg.height, cfg.width), 4.0 / cfg.width))
-    nowhere = dataclasses.replace(batch, hints=torch.full_like(everywhere.hints, float("nan")))
-    torch.manual_seed(0)
-    net = VOFramework(cfg).train()
+    net, batch, everywhere, nowhere = _net_and_hinted_batches()
     from_hints = preset("cpu").loss.model_copy(update={"pose_depth_from_hints": True})
     hinted_only = from_hints.model_copy(update={"pose_hinted_pixels_only": True})
     runs = {}
