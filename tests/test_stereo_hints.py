@@ -112,9 +112,12 @@ def test_the_hint_term_pulls_depth_net_only_where_the_hint_synthesises_better():
 
 
 def test_train_cli_trains_with_stereo_hints(tmp_path):
-    out = train_depth_only_on_the_plane(tmp_path, "--l-hints", "0.5", "--pose-depth-hints", "--pose-hinted-only")
-    loss = TrainConfig.from_json((out / "config.json").read_text()).loss
+    out = train_depth_only_on_the_plane(tmp_path, "--l-hints", "0.5", "--pose-depth-hints", "--pose-hinted-only",
+                                        "--mirror-keeps-cx", "--shift-px", "3")
+    config = TrainConfig.from_json((out / "config.json").read_text())
+    loss = config.loss
     assert (loss.stereo_hints, loss.pose_depth_from_hints, loss.pose_hinted_pixels_only) == (0.5, True, True)
+    assert (config.data.mirror_keeps_cx, config.data.shift_px) == (True, 3)
     rows = [json.loads(line) for line in (out / "train_log.jsonl").read_text().splitlines()]
     assert all(np.isfinite(row["stereo_hint"]) and row["stereo_hint"] > 0 for row in rows)
 

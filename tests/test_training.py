@@ -19,7 +19,7 @@ from model.inference import LearnedEstimator
 from model.losses import masked_mean, photometric_error
 from model.synthetic import make_sequence
 from model.training.config import DataConfig, IFGConfig, ModelConfig, OptimConfig, TrainConfig, preset
-from model.training.data import FrameStore, WindowSampler, mirror_window, open_training_sequences
+from model.training.data import FrameStore, WindowSampler, mirror_window, open_training_sequences, shift_window
 from model.training.schedule import StagedSchedule
 from model.training.trainer import AVERAGE_NAME, CHECKPOINT_NAME, CONFIG_NAME, LOG_NAME, Trainer
 from model.warping import warp_by_disparity, warp_by_pose
@@ -187,6 +187,44 @@ def test_the_sampler_mirrors_windows_with_mirror_prob():
     assert bool((plain.T_gt[..., 0, 2] > 0).all())
     half = WindowSampler([store], DataConfig(window=3, augment_prob=0.0, mirror_prob=0.5), seed=3).sample(64)
     assert 0.25 < float((half.T_gt[:, 0, 0, 2] < 0).float().mean()) < 0.75
+
+
+def test_shift_window_moves_the_images_hints_and_principal_point_alike():
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 255, (3, 2, 4, 12, 3), dtype=np.uint8)
+    hints = rng.uniform(0.01, 0.1, (3, 2, 4, 12)).astype(np.float16)
+    K = np.array([[10.0, 0.0, 5.2], [0.0, 10.0, 2.0], [0.0, 0.0, 1.0]])
+    for shift in (3, -2):
+        moved, K_moved, moved_hints = shift_window(frames, K, hints, shift)
+        kept = slice(max(shift, 0), 12 + min(shift, 0))  # the columns that hold shifted content
+        source = slice(max(-shift, 0), 12 - max(shift, 0))
+        np.testing.assert_array_equal(moved[:, :, :, kept], frames[:, :, :, source])
+        np.testing.assert_array_equal(moved_hints[..., kept], hints[..., source])
+        band = slice(0, shift) if shift > 0 else slice(12 + shift, 12)
+        assert np.isnan(moved_hints[..., band]).all()
+        edge = frames[:, :, :, :1] if shift > 0 else frames[:, :, :, -1:]
+        np.testing.assert_array_equal(moved[:, :, :, band], np.broadcast_to(edge, moved[:, :, :, band].shape))
+        assert K_moved[0, 2] == pytest.approx(5.2 + shift) and K[0, 2] == 5.2
+    assert shift_window(frames, K, None, 0)[0] is frames
+    with pytest.raises(ValueError, match="leaves nothing"):
+        shift_window(frames, K, None, 12)
+
+
+def test_the_sampler_can_keep_the_rigs_cx_in_mirrored_windows_and_shift_every_window():
+    store = FrameStore.from_sequence(ps.sequence(frames=6, width=160, height=64), 64, 160)
+    store = dataclasses.replace(store, calibration=dataclasses.replace(store.calibration, cx=75.2))
+    config = DataConfig(window=3, augment_prob=0.0, mirror_prob=1.0)
+    mirrored = WindowSampler([store], config, seed=3).sample(4)
+    kept = WindowSampler([store], config.model_copy(update={"mirror_keeps_cx": True}), seed=3).sample(4)
+    torch.testing.assert_close(mirrored.K[:, 0, 2], torch.full((4,), 159 - 75.2))
+    shift = round(2 * 75.2 - 159)  # -9: the mirrored content moves 9 px to the left
+    torch.testing.assert_close(kept.K[:, 0, 2], torch.full((4,), 159 - 75.2 + shift))
+    assert float((kept.K[:, 0, 2] - 75.2).abs().max()) <= 0.5
+    torch.testing.assert_close(kept.left[..., :160 + shift], mirrored.left[..., -shift:])
+    torch.testing.assert_close(kept.T_gt, mirrored.T_gt)  # the motion is the mirrored world's either way
+    shifted = WindowSampler([store], DataConfig(window=3, augment_prob=0.0, shift_px=4), seed=3).sample(64)
+    offsets = (shifted.K[:, 0, 2] - 75.2).round()
+    assert float(offsets.abs().max()) <= 4 and len(set(offsets.tolist())) > 4
 
 
 def test_the_sampler_mirrors_windows_of_sequences_without_ground_truth():

@@ -258,6 +258,17 @@ class DataConfig(_Config):
     roles, which is exactly what the mirrored world looks like through the same rig. Turns to one side
     become turns to the other (yaw, roll and sideways translation change sign), so a training set whose
     drives turn mostly one way still teaches both.
+
+    Two horizontal shifts of a window's images and hints (beyond the paper; both off by default): the content
+    moves by a whole number of pixels, the columns that come in repeat the edge (their hints are NaN), and the
+    intrinsics' ``cx`` moves with it, so the geometry stays exact.
+
+    * ``mirror_keeps_cx``: a mirrored window is shifted by ``round(2 cx - (W - 1))`` pixels, which brings its
+      ``cx`` back to within half a pixel of the rig's. Mirroring alone moves it to ``W - 1 - cx`` (6.6 px
+      away at the ``cpu`` preset's 96x320 for the kitti-like rig), a cue by which a network with intrinsics
+      channels tells mirrored windows from direct ones (README, "A third hint run").
+    * ``shift_px``: every window is also shifted by a random whole number of pixels in ``[-shift_px,
+      shift_px]``, so that neither ``cx`` nor the repeated band says which kind a window is.
     """
 
     window: int = 3
@@ -267,6 +278,8 @@ class DataConfig(_Config):
     gamma: tuple[float, float] = (0.8, 1.2)
     colour: tuple[float, float] = (0.8, 1.2)
     mirror_prob: float = Field(0.0, ge=0.0, le=1.0)
+    mirror_keeps_cx: bool = False
+    shift_px: int = Field(0, ge=0)
 
     @model_validator(mode="after")
     def _check(self) -> "DataConfig":

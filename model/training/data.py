@@ -192,6 +192,33 @@ def mirror_window(frames: np.ndarray, K: np.ndarray, T_gt: np.ndarray | None
     return mirrored, mirrored_intrinsics(K, frames.shape[3]), None if T_gt is None else MIRROR_X @ T_gt @ MIRROR_X
 
 
+def shift_window(frames: np.ndarray, K: np.ndarray, hints: np.ndarray | None, shift_px: int
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """A window's images moved ``shift_px`` whole pixels to the right (negative: left), as the same rig with its
+    principal point moved by as much (``DataConfig.mirror_keeps_cx``, ``DataConfig.shift_px``).
+
+    Args:
+        frames: ``(n,2,H,W,3)`` uint8 stereo frames.
+        K: ``(3,3)`` intrinsics, pixels.
+        hints: ``(n,2,H,W)`` stereo hints (width-normalised, NaN: none) or ``None``.
+        shift_px: pixels; the columns that come in repeat the image's edge column and get no hint.
+
+    Returns ``(frames', K' with cx + shift_px, hints')``; disparities do not change, both views moving alike.
+    """
+    width = frames.shape[3]
+    if shift_px == 0:
+        return frames, K, hints
+    if abs(shift_px) >= width:
+        raise ValueError(f"a shift of {shift_px} px leaves nothing of a {width}-pixel image")
+    source = np.arange(width) - shift_px
+    columns = np.clip(source, 0, width - 1)
+    K_shifted = np.array(K, dtype=np.float64, copy=True)
+    K_shifted[0, 2] += shift_px
+    if hints is not None:
+        hints = np.where((source >= 0) & (source < width), hints[..., columns], np.nan).astype(hints.dtype)
+    return np.ascontiguousarray(frames[:, :, :, columns]), K_shifted, hints
+
+
 def mirror_hints(hints: np.ndarray) -> np.ndarray:
     """The stereo hints ``(n,2,H,W)`` of a window mirrored by :func:`mirror_window`: each view's hint flipped
     horizontally, the right view's becoming the left one's (disparities stay positive)."""
@@ -220,7 +247,7 @@ class WindowSampler:
     def sample(self, batch_size: int) -> Batch:
         cfg = self.config
         picks = self.rng.integers(0, len(self.windows), size=batch_size)
-        images, Ks, baselines, gts, hints = [], [], [], [], []
+        images, Ks, baselines, gts, hints, rig_cx = [], [], [], [], [], []
         for pick in picks:
             s, start = self.windows[pick]
             store = self.stores[s]
@@ -228,6 +255,7 @@ class WindowSampler:
             if self.has_hints:
                 hints.append(np.asarray(store.hints[start:start + cfg.window]))
             Ks.append(store.calibration.K)
+            rig_cx.append(store.calibration.K[0, 2])
             baselines.append(store.calibration.baseline_m)
             if self.has_ground_truth:
                 gts.append(store.T_gt[start:start + cfg.window - 1])
@@ -238,6 +266,16 @@ class WindowSampler:
                     gts[i] = T_gt
                 if hints:
                     hints[i] = mirror_hints(hints[i])
+        shifts = np.zeros(batch_size, dtype=int)
+        if cfg.mirror_keeps_cx:  # a mirrored window has cx' = W - 1 - cx: move it back by the nearest whole pixel
+            shifts += np.rint([store_cx - K[0, 2] for store_cx, K in zip(rig_cx, Ks)]).astype(int)
+        if cfg.shift_px > 0:
+            shifts += self.rng.integers(-cfg.shift_px, cfg.shift_px + 1, size=batch_size)
+        for i in np.flatnonzero(shifts):
+            images[i], Ks[i], shifted_hints = shift_window(images[i], Ks[i], hints[i] if hints else None,
+                                                           int(shifts[i]))
+            if hints:
+                hints[i] = shifted_hints
         x = torch.from_numpy(np.stack(images)).permute(0, 1, 2, 5, 3, 4).float() / 255.0  # (B,n,2,3,H,W)
         x = self.augment(x)
         return Batch(

@@ -87,6 +87,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             None, "--pose-hinted-only/--pose-unhinted-too",
             help="with --pose-depth-hints, the pose syntheses and the rigid-flow term leave out the pixels that "
                  "have no hint and are nearer than the far field (beyond the paper; default: the preset's)"),
+        mirror_keeps_cx: Optional[bool] = typer.Option(
+            None, "--mirror-keeps-cx/--mirror-moves-cx",
+            help="shift mirrored windows by whole pixels so that they keep the rig's cx (beyond the paper; "
+                 "default: the preset's)"),
+        shift_px: Optional[int] = typer.Option(
+            None, "--shift-px", min=0,
+            help="shift every window by a random whole number of pixels up to this (default: the preset's, 0)"),
         depth_only: bool = typer.Option(False, "--depth-only",
                                         help="train DepthNet alone, on the stereo terms, for every step"),
         depth_width: Optional[int] = typer.Option(
@@ -131,6 +138,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                                 pose_depth_detached=pose_depth_detached, stereo_hints=stereo_hints,
                                 pose_depth_from_hints=pose_depth_from_hints,
                                 pose_hinted_pixels_only=pose_hinted_pixels_only)
+            cfg = _with_options(cfg, "data", mirror_keeps_cx=mirror_keeps_cx, shift_px=shift_px)
             if seed is not None:
                 cfg = cfg.model_copy(update={"seed": seed})
             if weight_average is not None:
