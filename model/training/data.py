@@ -247,7 +247,7 @@ class WindowSampler:
     def sample(self, batch_size: int) -> Batch:
         cfg = self.config
         picks = self.rng.integers(0, len(self.windows), size=batch_size)
-        images, Ks, baselines, gts, hints, rig_cx = [], [], [], [], [], []
+        images, Ks, baselines, gts, hints = [], [], [], [], []
         for pick in picks:
             s, start = self.windows[pick]
             store = self.stores[s]
@@ -255,20 +255,20 @@ class WindowSampler:
             if self.has_hints:
                 hints.append(np.asarray(store.hints[start:start + cfg.window]))
             Ks.append(store.calibration.K)
-            rig_cx.append(store.calibration.K[0, 2])
             baselines.append(store.calibration.baseline_m)
             if self.has_ground_truth:
                 gts.append(store.T_gt[start:start + cfg.window - 1])
+        shifts = np.zeros(batch_size, dtype=int)
         if cfg.mirror_prob > 0:
             for i in np.flatnonzero(self.rng.random(batch_size) < cfg.mirror_prob):
+                rig_cx = Ks[i][0, 2]
                 images[i], Ks[i], T_gt = mirror_window(images[i], Ks[i], gts[i] if gts else None)
+                if cfg.mirror_keeps_cx:  # cx' = W - 1 - cx: moved back by the nearest whole pixel
+                    shifts[i] = int(np.rint(rig_cx - Ks[i][0, 2]))
                 if gts:
                     gts[i] = T_gt
                 if hints:
                     hints[i] = mirror_hints(hints[i])
-        shifts = np.zeros(batch_size, dtype=int)
-        if cfg.mirror_keeps_cx:  # a mirrored window has cx' = W - 1 - cx: move it back by the nearest whole pixel
-            shifts += np.rint([store_cx - K[0, 2] for store_cx, K in zip(rig_cx, Ks)]).astype(int)
         if cfg.shift_px > 0:
             shifts += self.rng.integers(-cfg.shift_px, cfg.shift_px + 1, size=batch_size)
         for i in np.flatnonzero(shifts):
