@@ -22,6 +22,9 @@ F2FPE steps ``T_t_t1`` are compared with the ground truth's, frame by frame, on 
 
     python scripts/pose_error_breakdown.py --checkpoint default --seeds 1,3,4 [--mirror-average]
 
+The bench's drives (seeds 1, 3, 4) are the test set; choose between checkpoints of one run (its average or its
+last iterate, say) on the validation drives, ``--seeds 6,7,8``, which neither training nor the bench uses.
+
 The numbers are diagnostics for the README's accuracy section; they need the renderer's ground truth.
 """
 

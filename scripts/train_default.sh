@@ -4,7 +4,8 @@
 #   bash scripts/train_default.sh [OUT]        (OUT defaults to runs/default)
 #
 # 1. renders the training drives: kitti-like seeds 1000-1009 (seeds >= 1000 are reserved for training; the
-#    accuracy bench holds out 1-5, the classical VO was tuned on 100-102), 240 frames each at 192x640;
+#    accuracy bench holds out 1-5, 6-8 are validation drives for choosing between checkpoints, the classical VO
+#    was tuned on 100-102), 240 frames each at 192x640;
 # 2. trains the cpu preset with TAPE (at a tenth of the pose-consistency weight, the best TAPE setting measured),
 #    and the same preset without TAPE, both with seed 1, each keeping a moving average of its weights (decay
 #    0.995 per step, about the last 200 steps) in RUN/average.ckpt;
