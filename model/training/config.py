@@ -202,6 +202,14 @@ class LossConfig(_Config):
             where the right camera does not see (a third of the left tenth of a kitti-like view), and
             mirrored windows put them on the same side again, so DepthNet's error there is a bias of the rig
             that mirroring does not cancel (beyond the paper; off by default).
+        pose_hints: weight of a term beyond the paper (0 turns it off): F2FPE's poses of each pair (both
+            directions with ``backward_pairs``) are pulled towards the classical stereo VO's measurement of the
+            same pair (:mod:`model.training.pose_hints`; no ground truth), by
+            :func:`model.training.objective.pose_hint_term`. Needs the batch's pose hints (the trainer runs the
+            classical estimator over its sequences when the weight is above 0); fine-tuning turns it off.
+        pose_hint_rotation_m_per_rad: in that term, metres of translation error that a radian of rotation error
+            counts as. At 10, 0.1 deg of rotation (1.7 mrad) counts as 1.7 cm, both about the size of the
+            network's per-pair errors.
     """
 
     alpha: float = 0.85
@@ -224,6 +232,8 @@ class LossConfig(_Config):
     stereo_hints: float = Field(0.0, ge=0.0)
     pose_depth_from_hints: bool = False
     pose_hinted_pixels_only: bool = False
+    pose_hints: float = Field(0.0, ge=0.0)
+    pose_hint_rotation_m_per_rad: float = Field(10.0, gt=0.0)
 
     @model_validator(mode="after")
     def _check(self) -> "LossConfig":

@@ -22,10 +22,11 @@ import torch
 from model.atomic import atomic_write_text
 from model.camera import StereoCalibration, parse_image_size
 from model.errors import InputError
-from model.mirror import MIRROR_X, mirrored_intrinsics
+from model.mirror import MIRROR_X, mirrored_intrinsics, mirrored_motion_from_left
 from model.sequence import StereoSequence
 from model.training.config import DataConfig
 from model.training.objective import Batch
+from model.training.pose_hints import POSE_HINTS_VERSION, sequence_pose_hints
 from model.training.stereo_hints import HINTS_VERSION, sequence_hints
 
 
@@ -49,6 +50,8 @@ class FrameStore:
         T_gt: ``(n-1,4,4)`` ground-truth ``T_t_t1`` between consecutive stored frames, or ``None``.
         hints: ``(n,2,H,W)`` float16 stereo hints of the left and right views
             (:mod:`model.training.stereo_hints`, width-normalised disparity, NaN: none), or ``None``.
+        pose_hints: ``(n-1,4,4)`` the classical estimator's ``T_t_t1`` between consecutive stored frames
+            (:mod:`model.training.pose_hints`, metres, NaN: none), or ``None``.
     """
 
     name: str
@@ -57,15 +60,18 @@ class FrameStore:
     frame_indices: np.ndarray
     T_gt: np.ndarray | None
     hints: np.ndarray | None = None
+    pose_hints: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.frames)
 
     @classmethod
     def from_sequence(cls, sequence: StereoSequence, height: int, width: int, cache_dir: str | Path | None = None,
-                      on_frame: Callable[[], None] | None = None, with_hints: bool = False) -> "FrameStore":
+                      on_frame: Callable[[], None] | None = None, with_hints: bool = False,
+                      with_pose_hints: bool = False) -> "FrameStore":
         """Read ``sequence`` once (or reuse its cache under ``cache_dir``) at ``height x width``; ``with_hints``
-        also matches every pair at the source resolution for its stereo hints (a second pass, also cached)."""
+        also matches every pair at the source resolution for its stereo hints, ``with_pose_hints`` runs the
+        classical estimator over it for its pose hints (each a second pass, also cached)."""
         cached = None
         if cache_dir is not None:
             Path(cache_dir).mkdir(parents=True, exist_ok=True)
@@ -73,6 +79,8 @@ class FrameStore:
         store = cls._frames_of(sequence, height, width, cached, on_frame)
         if with_hints:
             store.hints = _hints_of(sequence, store, cached)
+        if with_pose_hints:
+            store.pose_hints = _pose_hints_of(sequence, store, cached)
         return store
 
     @classmethod
@@ -101,18 +109,34 @@ def _hints_of(sequence: StereoSequence, store: FrameStore, cached: Path | None) 
     ``cached`` plus a suffix when given."""
     height, width = store.frames.shape[2:4]
     path = None if cached is None else cached.with_name(f"{cached.name}-hints-v{HINTS_VERSION}.npy")
-    if path is not None and path.is_file():
-        hints = np.load(path, mmap_mode="r")
-    else:
-        hints = sequence_hints(sequence, width, height)
-        if path is not None:
-            tmp = path.with_suffix(".partial")
-            with open(tmp, "wb") as f:
-                np.save(f, hints)
-            tmp.replace(path)
+    hints = _cached_array(path, lambda: sequence_hints(sequence, width, height))
     if hints.shape != (len(store), 2, height, width):
         raise InputError(f"sequence {sequence.name!r}: {hints.shape[0]} stereo hints for {len(store)} frames")
     return hints
+
+
+def _pose_hints_of(sequence: StereoSequence, store: FrameStore, cached: Path | None) -> np.ndarray:
+    """The pose hints of ``store``'s consecutive frames, ``(n-1,4,4)`` float64, from (and to) the cache file
+    named ``cached`` plus a suffix when given."""
+    path = None if cached is None else cached.with_name(f"{cached.name}-posehints-v{POSE_HINTS_VERSION}.npy")
+    hints = _cached_array(path, lambda: sequence_pose_hints(sequence, store.frame_indices))
+    if hints.shape != (len(store) - 1, 4, 4):
+        raise InputError(f"sequence {sequence.name!r}: {hints.shape[0]} pose hints for {len(store)} frames")
+    return hints
+
+
+def _cached_array(path: Path | None, compute: Callable[[], np.ndarray]) -> np.ndarray:
+    """The array saved at ``path`` (memory-mapped), or ``compute()``'s, then saved there atomically (``path``
+    None: no cache)."""
+    if path is not None and path.is_file():
+        return np.load(path, mmap_mode="r")
+    array = compute()
+    if path is not None:
+        tmp = path.with_suffix(".partial")
+        with open(tmp, "wb") as f:
+            np.save(f, array)
+        tmp.replace(path)
+    return array
 
 
 def _cache_key(sequence: StereoSequence, height: int, width: int) -> str:
@@ -243,11 +267,12 @@ class WindowSampler:
         self.rng = np.random.default_rng(seed)
         self.has_ground_truth = all(store.T_gt is not None for store in self.stores)
         self.has_hints = all(store.hints is not None for store in self.stores)
+        self.has_pose_hints = all(store.pose_hints is not None for store in self.stores)
 
     def sample(self, batch_size: int) -> Batch:
         cfg = self.config
         picks = self.rng.integers(0, len(self.windows), size=batch_size)
-        images, Ks, baselines, gts, hints = [], [], [], [], []
+        images, Ks, baselines, gts, hints, pose_hints = [], [], [], [], [], []
         for pick in picks:
             s, start = self.windows[pick]
             store = self.stores[s]
@@ -258,6 +283,8 @@ class WindowSampler:
             baselines.append(store.calibration.baseline_m)
             if self.has_ground_truth:
                 gts.append(store.T_gt[start:start + cfg.window - 1])
+            if self.has_pose_hints:
+                pose_hints.append(np.asarray(store.pose_hints[start:start + cfg.window - 1]))
         shifts = np.zeros(batch_size, dtype=int)
         if cfg.mirror_prob > 0:
             for i in np.flatnonzero(self.rng.random(batch_size) < cfg.mirror_prob):
@@ -269,6 +296,8 @@ class WindowSampler:
                     gts[i] = T_gt
                 if hints:
                     hints[i] = mirror_hints(hints[i])
+                if pose_hints:
+                    pose_hints[i] = mirrored_motion_from_left(pose_hints[i], baselines[i])
         if cfg.shift_px > 0:
             shifts += self.rng.integers(-cfg.shift_px, cfg.shift_px + 1, size=batch_size)
         for i in np.flatnonzero(shifts):
@@ -284,6 +313,7 @@ class WindowSampler:
             baseline_m=torch.tensor(baselines, dtype=torch.float32),
             T_gt=torch.from_numpy(np.stack(gts)).float() if self.has_ground_truth else None,
             hints=torch.from_numpy(np.stack(hints)).float() if self.has_hints else None,
+            pose_hints=torch.from_numpy(np.stack(pose_hints)).float() if self.has_pose_hints else None,
         )
 
     def augment(self, x: torch.Tensor) -> torch.Tensor:

@@ -112,7 +112,7 @@ LR_HALVINGS = 2
 """Each fine-tuning stage's rate halves once, at its middle (``StagedSchedule`` with 2 periods)."""
 
 FINETUNE_LOSS_OVERRIDES = {"rigid_flow": 0.0, "stereo_hints": 0.0, "pose_depth_from_hints": False,
-                           "pose_hinted_pixels_only": False}
+                           "pose_hinted_pixels_only": False, "pose_hints": 0.0}
 """Changes to the checkpoint's :class:`~model.training.config.LossConfig` while fine-tuning (module docstring);
 the saved checkpoint keeps the source's config, and ``info["loss_overrides"]`` records these."""
 

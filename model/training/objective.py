@@ -50,6 +50,8 @@ class Batch:
         T_gt: ``(B,n-1,4,4)`` ground-truth ``T_t_t1`` of each pair, or ``None``.
         hints: ``(B,n,2,H,W)`` stereo hints of the left and right views (width-normalised disparity, NaN:
             none; :mod:`model.training.stereo_hints`), or ``None``.
+        pose_hints: ``(B,n-1,4,4)`` the classical estimator's ``T_t_t1`` of each pair (metres, NaN: none;
+            :mod:`model.training.pose_hints`), or ``None``.
     """
 
     left: torch.Tensor
@@ -58,11 +60,12 @@ class Batch:
     baseline_m: torch.Tensor
     T_gt: torch.Tensor | None = None
     hints: torch.Tensor | None = None
+    pose_hints: torch.Tensor | None = None
 
     def to(self, device: torch.device) -> "Batch":
         move = (lambda t: None if t is None else t.to(device, non_blocking=True))
         return Batch(move(self.left), move(self.right), move(self.K), move(self.baseline_m), move(self.T_gt),
-                     move(self.hints))
+                     move(self.hints), move(self.pose_hints))
 
 
 @dataclass
@@ -238,6 +241,21 @@ def _stereo_hint_term(disps: list[torch.Tensor], hints: torch.Tensor, left: torc
     return total / len(disps)
 
 
+def pose_hint_term(pose: torch.Tensor, T_hint: torch.Tensor, rotation_m_per_rad: float) -> torch.Tensor:
+    """``LossConfig.pose_hints``'s term: pose vectors ``(P,6)`` of ``T_t_t1`` against hints ``(P,4,4)`` (NaN
+    rows: none). With the error ``E = inv(T_hint) @ T_pred``, the mean over hinted pairs of the L1 norm of its
+    translation (metres) plus ``rotation_m_per_rad`` times the L1 norm of its rotation vector (radians, from
+    the antisymmetric part: exact to second order, and the errors are a fraction of a degree). 0 without a
+    hinted pair."""
+    hinted = torch.isfinite(T_hint).flatten(1).all(dim=1)
+    if not bool(hinted.any()):
+        return pose.sum() * 0.0
+    error = se3_inverse(T_hint[hinted]) @ pose_vector_to_matrix(pose[hinted])
+    R = error[:, :3, :3]
+    rotation = 0.5 * torch.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0], R[:, 1, 0] - R[:, 0, 1]], dim=-1)
+    return (error[:, :3, 3].abs().sum(dim=-1) + rotation_m_per_rad * rotation.abs().sum(dim=-1)).mean()
+
+
 def stereo_terms(disps: list[torch.Tensor], lefts: list[torch.Tensor], rights: list[torch.Tensor],
                  cfg: LossConfig, hints: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Stereo synthesis, left-right, smoothness and regularisation terms for DepthNet outputs ``disps``
@@ -341,6 +359,14 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
                                                    K_pairs[:run], base_pairs[:run], norm_px, cfg,
                                                    None if first_used is None else first_used[:run])
             total = total + cfg.rigid_flow * terms["rigid_flow"]
+        if cfg.pose_hints > 0.0:
+            if batch.pose_hints is None:
+                raise ValueError("LossConfig.pose_hints is on but the batch has no pose hints")
+            T_hint = batch.pose_hints.flatten(0, 1).float()
+            if cfg.backward_pairs:
+                T_hint = torch.cat([T_hint, se3_inverse(T_hint)])
+            terms["pose_hint"] = pose_hint_term(out.pose[:run].float(), T_hint, cfg.pose_hint_rotation_m_per_rad)
+            total = total + cfg.pose_hints * terms["pose_hint"]
         if out.initial_flow is not None and out.initial_flow.requires_grad:
             terms["initial_flow"] = _flow_synthesis([out.initial_flow], flow_targets, flow_sources, cfg)
             total = total + terms["initial_flow"]

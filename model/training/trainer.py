@@ -125,7 +125,8 @@ class Trainer:
         atomic_write_text(self.out_dir / CONFIG_NAME, cfg.to_json())
 
         stores = [FrameStore.from_sequence(seq, cfg.model.height, cfg.model.width, self.cache_dir,
-                                           with_hints=cfg.loss.stereo_hints > 0.0 or cfg.loss.pose_depth_from_hints)
+                                           with_hints=cfg.loss.stereo_hints > 0.0 or cfg.loss.pose_depth_from_hints,
+                                           with_pose_hints=cfg.loss.pose_hints > 0.0)
                   for seq in self.sequences]
         sampler = WindowSampler(stores, cfg.data, seed=cfg.seed)
         net = VOFramework(cfg.model).to(self.device)

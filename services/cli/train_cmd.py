@@ -87,6 +87,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             None, "--pose-hinted-only/--pose-unhinted-too",
             help="with --pose-depth-hints, the pose syntheses and the rigid-flow term leave out the pixels that "
                  "have no hint and are nearer than the far field (beyond the paper; default: the preset's)"),
+        pose_hints: Optional[float] = typer.Option(
+            None, "--l-pose-hints", min=0.0,
+            help="weight of the pose-hint term: F2FPE's poses pulled towards the classical stereo VO's "
+                 "measurement of each training pair (beyond the paper; 0 turns it off)"),
         mirror_keeps_cx: Optional[bool] = typer.Option(
             None, "--mirror-keeps-cx/--mirror-moves-cx",
             help="shift mirrored windows by whole pixels so that they keep the rig's cx (beyond the paper; "
@@ -137,7 +141,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                                 far_disparity_px=far_disparity_px, tape_detach_inputs=tape_detach_inputs,
                                 pose_depth_detached=pose_depth_detached, stereo_hints=stereo_hints,
                                 pose_depth_from_hints=pose_depth_from_hints,
-                                pose_hinted_pixels_only=pose_hinted_pixels_only)
+                                pose_hinted_pixels_only=pose_hinted_pixels_only, pose_hints=pose_hints)
             cfg = _with_options(cfg, "data", mirror_keeps_cx=mirror_keeps_cx, shift_px=shift_px)
             if seed is not None:
                 cfg = cfg.model_copy(update={"seed": seed})

@@ -1,0 +1,55 @@
+"""Pose hints: the classical stereo VO's relative motions as a training target for F2FPE (beyond the paper).
+
+The paper trains F2FPE from photometric terms alone. Their optimum sits where DepthNet's depth puts it, and
+DepthNet's depth errors (README, "DepthNet's depth: the loss or the fit?") bias it: a short step and a roll
+that the network learns. The classical estimator (:class:`model.classical.ClassicalStereoVO`) measures each
+training pair's motion from the stereo images alone (KLT tracks, stereo triangulation, PnP), with no ground
+truth and no learned part, several times more precisely than the network: on training drive 1000 (240 frames
+at 192x640) its steps are off by 4 mm and 0.010 deg per frame on average, the network's by about 2.5 cm and
+0.055 deg (the trainer's ``translation_error_m`` / ``rotation_error_deg``). Using an older method's output to
+supervise a learned one is Klodt and Vedaldi's idea (ECCV 2018, "Supervising the new with the old"); stereo
+hints (:mod:`model.training.stereo_hints`) do the same for DepthNet.
+
+A hint is ``T_t_t1`` between consecutive stored frames, read off the classical trajectory
+``inv(T_world_t) @ T_world_t1``. A pair with a frame whose pose the estimator did not measure (``fallback`` is
+the motion prior: tracking lost, an implausible motion, a blank image) gets NaN and is left out of the term;
+held poses at a stop (``fallback`` stationary) are measurements of no motion and are kept.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from model.classical import FALLBACK_MOTION_PRIOR, ClassicalStereoVO
+from model.errors import InputError
+from model.sequence import StereoSequence
+
+POSE_HINTS_VERSION = 1
+"""Bumped whenever the hints of a sequence would change; part of their cache file's name."""
+
+
+def sequence_pose_hints(sequence: StereoSequence, frame_indices: np.ndarray) -> np.ndarray:
+    """The classical estimator's ``T_t_t1`` between consecutive frames of ``frame_indices``.
+
+    Args:
+        sequence: the stereo sequence, at its own resolution (the estimator reads it as a user's job would).
+        frame_indices: ``(n,)`` the source frame numbers of the stored frames, increasing.
+
+    Returns:
+        ``(n-1,4,4)`` float64 transforms (metres), NaN where the estimator fell back to its motion prior at
+        either frame of the pair or at any frame between the two.
+    """
+    result = ClassicalStereoVO().estimate(sequence)
+    position = {int(index): i for i, index in enumerate(result.trajectory.frame_indices)}
+    missing = [int(i) for i in frame_indices if int(i) not in position]
+    if missing:
+        raise InputError(f"sequence {sequence.name!r}: the classical estimator gave no pose for frames "
+                         f"{missing[:5]}", code="pose_hints_missing")
+    rows = np.array([position[int(i)] for i in frame_indices])
+    T_world = result.trajectory.T_world_cam[rows]
+    hints = np.linalg.inv(T_world[:-1]) @ T_world[1:]
+    measured = np.array([frame["fallback"] != FALLBACK_MOTION_PRIOR for frame in result.frames])
+    for k, (a, b) in enumerate(zip(rows[:-1], rows[1:])):
+        if not measured[a:b + 1].all():
+            hints[k] = np.nan
+    return hints
