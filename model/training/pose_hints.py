@@ -4,10 +4,11 @@ The paper trains F2FPE from photometric terms alone. Their optimum sits where De
 DepthNet's depth errors (README, "DepthNet's depth: the loss or the fit?") bias it: a short step and a roll
 that the network learns. The classical estimator (:class:`model.classical.ClassicalStereoVO`) measures each
 training pair's motion from the stereo images alone (KLT tracks, stereo triangulation, PnP), with no ground
-truth and no learned part, several times more precisely than the network: on training drive 1000 (240 frames
-at 192x640) its steps are off by 4 mm and 0.010 deg per frame on average, the network's by about 2.5 cm and
-0.055 deg (the trainer's ``translation_error_m`` / ``rotation_error_deg``). Using an older method's output to
-supervise a learned one is Klodt and Vedaldi's idea (ECCV 2018, "Supervising the new with the old"); stereo
+truth and no learned part, far more precisely than the network: on the ten training drives of
+``scripts/train_default.sh`` its moving steps are off by 4.9 mm and 0.013 deg on average, with no bias over
+0.003 deg per frame in any angle and 0.07 % in length (``scripts/pose_hint_error.py``), where the packaged
+default's training windows are off by 5.4 cm and 0.060 deg (``default.json``'s last training-log rows).
+Using an older method's output to supervise a learned one is Klodt and Vedaldi's idea (ECCV 2018, "Supervising the new with the old"); stereo
 hints (:mod:`model.training.stereo_hints`) do the same for DepthNet.
 
 A hint is ``T_t_t1`` between consecutive stored frames, read off the classical trajectory
