@@ -8,8 +8,9 @@ truth and no learned part, far more precisely than the network: on the ten train
 ``scripts/train_default.sh`` its moving steps are off by 4.9 mm and 0.013 deg on average, with no bias over
 0.003 deg per frame in any angle and 0.07 % in length (``scripts/pose_hint_error.py``), where the packaged
 default's training windows are off by 5.4 cm and 0.060 deg (``default.json``'s last training-log rows).
-Using an older method's output to supervise a learned one is Klodt and Vedaldi's idea (ECCV 2018, "Supervising the new with the old"); stereo
-hints (:mod:`model.training.stereo_hints`) do the same for DepthNet.
+Using an older method's output to supervise a learned one is Klodt and Vedaldi's idea (ECCV 2018,
+"Supervising the new with the old"); stereo hints (:mod:`model.training.stereo_hints`) do the same for
+DepthNet.
 
 A hint is ``T_t_t1`` between consecutive stored frames, read off the classical trajectory
 ``inv(T_world_t) @ T_world_t1``. A pair with a frame whose pose the estimator did not measure (``fallback`` is
