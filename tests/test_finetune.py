@@ -104,7 +104,7 @@ def test_finetune_adapts_every_part_and_writes_a_loadable_checkpoint(tiny_checkp
     assert info["translation_error_m_first"] >= 0  # the plane has ground truth: logged, not trained on
     # recorded; the saved config is the source's
     assert info["loss_overrides"] == {"rigid_flow": 0.0, "stereo_hints": 0.0, "pose_depth_from_hints": False,
-                                      "pose_hinted_pixels_only": False}
+                                      "pose_hinted_pixels_only": False, "pose_hints": 0.0}
 
     source, tuned = read_checkpoint(tiny_checkpoint), read_checkpoint(path)
     assert tuned["config"] == source["config"] and tuned["step"] == 7 + 3

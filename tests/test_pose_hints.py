@@ -111,11 +111,20 @@ def test_train_cli_trains_with_pose_hints(street, tmp_path):
     out = tmp_path / "run"
     result = CliRunner().invoke(build_app(), [
         "train", "--config", "cpu", "--data", str(data), "--steps", "2", "--out", str(out), "--size", "64x192",
-        "--no-tape", "--l-pose-hints", "0.5", "--cache", str(tmp_path / "cache"), "-q"])
+        "--no-tape", "--l-pose-hints", "0.5", "--pose-hint-rotation-weight", "30", "--cache", str(tmp_path / "cache"), "-q"])
     assert result.exit_code == 0, result.output
     config = TrainConfig.from_json((out / "config.json").read_text())
-    assert config.loss.pose_hints == 0.5 and LossConfig().pose_hints == 0.0
+    assert (config.loss.pose_hints, config.loss.pose_hint_rotation_m_per_rad) == (0.5, 30.0)
+    assert LossConfig().pose_hints == 0.0
     rows = [json.loads(line) for line in (out / LOG_NAME).read_text().splitlines()]
     full = [row for row in rows if row["stage"] == "full"]
     assert full and all(np.isfinite(row["pose_hint"]) and row["pose_hint"] > 0 for row in full)
     assert list((tmp_path / "cache").glob("*-posehints-v*.npy"))
+
+
+def test_train_cli_refuses_a_rotation_weight_that_is_not_positive(tmp_path):
+    result = CliRunner().invoke(build_app(), ["train", "--config", "cpu", "--data", "synthetic:kitti-like:frames=4",
+                                              "--out", str(tmp_path / "run"), "--pose-hint-rotation-weight", "0",
+                                              "-q"])
+    assert result.exit_code == 2
+    assert "pose_hint_rotation_m_per_rad" in result.output, result.output

@@ -91,6 +91,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             None, "--l-pose-hints", min=0.0,
             help="weight of the pose-hint term: F2FPE's poses pulled towards the classical stereo VO's "
                  "measurement of each training pair (beyond the paper; 0 turns it off)"),
+        pose_hint_rotation_m_per_rad: Optional[float] = typer.Option(
+            None, "--pose-hint-rotation-weight",
+            help="in the pose-hint term, metres of translation error that a radian of rotation error counts as "
+                 "(default: the preset's, 10)"),
         mirror_keeps_cx: Optional[bool] = typer.Option(
             None, "--mirror-keeps-cx/--mirror-moves-cx",
             help="shift mirrored windows by whole pixels so that they keep the rig's cx (beyond the paper; "
@@ -141,7 +145,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                                 far_disparity_px=far_disparity_px, tape_detach_inputs=tape_detach_inputs,
                                 pose_depth_detached=pose_depth_detached, stereo_hints=stereo_hints,
                                 pose_depth_from_hints=pose_depth_from_hints,
-                                pose_hinted_pixels_only=pose_hinted_pixels_only, pose_hints=pose_hints)
+                                pose_hinted_pixels_only=pose_hinted_pixels_only, pose_hints=pose_hints,
+                                pose_hint_rotation_m_per_rad=pose_hint_rotation_m_per_rad)
             cfg = _with_options(cfg, "data", mirror_keeps_cx=mirror_keeps_cx, shift_px=shift_px)
             if seed is not None:
                 cfg = cfg.model_copy(update={"seed": seed})
