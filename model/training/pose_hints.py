@@ -42,14 +42,12 @@ def sequence_pose_hints(sequence: StereoSequence, frame_indices: np.ndarray) -> 
         either frame of the pair or at any frame between the two.
     """
     result = ClassicalStereoVO().estimate(sequence)
-    position = {int(index): i for i, index in enumerate(result.trajectory.frame_indices)}
-    missing = [int(i) for i in frame_indices if int(i) not in position]
-    if missing:
-        raise InputError(f"sequence {sequence.name!r}: the classical estimator gave no pose for frames "
-                         f"{missing[:5]}", code="pose_hints_missing")
-    rows = np.array([position[int(i)] for i in frame_indices])
-    T_world = result.trajectory.T_world_cam[rows]
-    hints = np.linalg.inv(T_world[:-1]) @ T_world[1:]
+    try:
+        hints = result.trajectory.select(frame_indices).relative_motions()
+    except KeyError:
+        raise InputError(f"sequence {sequence.name!r}: the classical estimator gave no pose for some stored "
+                         "frames", code="pose_hints_missing") from None
+    rows = np.searchsorted(result.trajectory.frame_indices, frame_indices)
     measured = np.array([frame["fallback"] != FALLBACK_MOTION_PRIOR for frame in result.frames])
     for k, (a, b) in enumerate(zip(rows[:-1], rows[1:])):
         if not measured[a:b + 1].all():
