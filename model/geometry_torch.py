@@ -72,6 +72,9 @@ def se3_compose(T_a_b: torch.Tensor, T_b_c: torch.Tensor) -> torch.Tensor:
 
 
 def rotation_angle(R: torch.Tensor) -> torch.Tensor:
-    """Angle ``(...)`` radians of rotations ``(...,3,3)`` (``arccos((trace - 1) / 2)``, clamped)."""
+    """Angle ``(...)`` radians of rotations ``(...,3,3)``: ``atan2(sin, cos)`` with ``cos = (trace - 1) / 2``
+    and ``sin`` the norm of the antisymmetric part's axis vector, exact at small angles (where ``arccos`` of
+    a clamped cosine floors them) and finite everywhere."""
     cos = 0.5 * (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0)
-    return torch.acos(cos.clamp(-1.0 + 1e-7, 1.0 - 1e-7))
+    axis = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
+    return torch.atan2(0.5 * axis.norm(dim=-1), cos)

@@ -72,6 +72,14 @@ def test_pose_vector_matches_numpy_geometry_both_ways():
                                geometry.rotation_angle(T_np[:, :3, :3]), atol=1e-6)
 
 
+def test_rotation_angle_reads_small_angles_exactly():
+    """0.01 deg per frame is the size of the rotation errors that matter; an arccos of a clamped cosine read
+    every angle below 0.026 deg as 0.026 deg."""
+    angles = torch.tensor([0.0, 1e-6, 1.7e-4, 0.3, 3.0], dtype=torch.float64)
+    R = gt.euler_to_matrix(torch.stack([torch.zeros_like(angles), angles, torch.zeros_like(angles)], -1))
+    np.testing.assert_allclose(gt.rotation_angle(R).numpy(), angles.numpy(), rtol=1e-9, atol=1e-15)
+
+
 def test_pose_vector_to_matrix_is_differentiable():
     vector = torch.tensor([[0.1, -0.2, 0.05, 0.3, -0.1, 1.0]], dtype=torch.float64, requires_grad=True)
     assert torch.autograd.gradcheck(gt.pose_vector_to_matrix, (vector,))
