@@ -222,15 +222,20 @@ class F2FPE(nn.Module):
         self.pose_estimator = PoseEstimator(encoder_widths[-1], pool_grid, fc_hidden, rotation_scale,
                                             translation_scale)
 
-    def forward(self, img0: torch.Tensor, img1: torch.Tensor, K: torch.Tensor | None = None,
-                need_flow: bool = True) -> PoseNetOutput:
-        initial_flow = self.ifg(img0, img1)
+    def encode(self, initial_flow: torch.Tensor, K: torch.Tensor | None = None) -> list[torch.Tensor]:
+        """The Feature Encoder's seven maps (strides 2..128) of an IFG flow ``(B,2,H,W)`` pixels, with
+        ``K (B,3,3)`` at this resolution when the encoder reads intrinsics channels."""
         x = initial_flow / self.flow_scale_px
         if self.intrinsics_channels:
             if K is None:
                 raise ValueError("this F2FPE reads intrinsics channels: pass K")
             x = torch.cat([x, intrinsics_grid(K, *x.shape[-2:]).to(x.dtype)], dim=1)
-        features = self.encoder(x)
+        return self.encoder(x)
+
+    def forward(self, img0: torch.Tensor, img1: torch.Tensor, K: torch.Tensor | None = None,
+                need_flow: bool = True) -> PoseNetOutput:
+        initial_flow = self.ifg(img0, img1)
+        features = self.encode(initial_flow, K)
         pose = self.pose_estimator(features[-1])
         flows = None
         if need_flow and self.ffg is not None:

@@ -52,6 +52,8 @@ class FrameStore:
             (:mod:`model.training.stereo_hints`, width-normalised disparity, NaN: none), or ``None``.
         pose_hints: ``(n-1,4,4)`` the classical estimator's ``T_t_t1`` between consecutive stored frames
             (:mod:`model.training.pose_hints`, metres, NaN: none), or ``None``.
+        cache_prefix: the path, less its suffix, of the store's cache files (None: not cached); other
+            per-sequence caches add their own suffix to it.
     """
 
     name: str
@@ -61,6 +63,7 @@ class FrameStore:
     T_gt: np.ndarray | None
     hints: np.ndarray | None = None
     pose_hints: np.ndarray | None = None
+    cache_prefix: Path | None = None
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -77,6 +80,7 @@ class FrameStore:
             Path(cache_dir).mkdir(parents=True, exist_ok=True)
             cached = Path(cache_dir) / _cache_key(sequence, height, width)
         store = cls._frames_of(sequence, height, width, cached, on_frame)
+        store.cache_prefix = cached
         if with_hints:
             store.hints = _hints_of(sequence, store, cached)
         if with_pose_hints:

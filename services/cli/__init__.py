@@ -20,6 +20,7 @@ COMMAND_MODULES = [
     "services.cli.mcap_cmd",  # inspect; bench ingest
     "services.cli.classical_cmd",  # bench classical
     "services.cli.train_cmd",  # train; bench model
+    "services.cli.distil_cmd",  # distil
     "services.cli.finetune_cmd",  # finetune; bench finetune
 ]
 
