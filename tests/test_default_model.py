@@ -25,13 +25,17 @@ def test_the_default_checkpoint_is_the_cpu_preset_with_its_config_and_recipe():
     payload = read_checkpoint(DEFAULT_CHECKPOINT)
     assert payload["optimizer"] is None and payload["rng"] is None  # an inference copy
     config = load_checkpoint_config(DEFAULT_CHECKPOINT)
-    # scripts/train_default.sh ships its no-TAPE run: at this training length it beats the TAPE run (README)
-    assert config.preset == "cpu" and not config.model.tape and payload["step"] == config.steps
+    # scripts/train_default.sh ships its no-TAPE run (at this training length it beats the TAPE run), trained
+    # for all its steps, then its F2FPE pose path distilled into the classical estimator's steps (README)
+    assert config.preset == "cpu" and not config.model.tape and payload["info"]["start_step"] == config.steps
     assert config.data.mirror_prob > 0 and config.loss.rigid_flow > 0
+    distillation = payload["info"]["distillation"]
+    assert payload["step"] == distillation["steps"] and distillation["rotation_m_per_rad"] > 0
     saved = json.loads((ASSETS / "default.json").read_text())
     assert saved["config"] == json.loads(config.to_json())
-    assert "scripts/train_default.sh" in saved["command"]
-    assert "seeds 1000-1009" in payload["info"]["data"]
+    assert saved["distillation"]["config"] == distillation
+    assert "scripts/train_default.sh" in saved["command"] and "tgvo distil" in saved["distillation"]["command"]
+    assert "seeds 1000-1009 (training), 1000-1029 (pose distillation)" in payload["info"]["data"]
 
 
 @pytest.fixture(scope="module")
