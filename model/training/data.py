@@ -113,7 +113,7 @@ def _hints_of(sequence: StereoSequence, store: FrameStore, cached: Path | None) 
     ``cached`` plus a suffix when given."""
     height, width = store.frames.shape[2:4]
     path = None if cached is None else cached.with_name(f"{cached.name}-hints-v{HINTS_VERSION}.npy")
-    hints = _cached_array(path, lambda: sequence_hints(sequence, width, height))
+    hints = cached_array(path, lambda: sequence_hints(sequence, width, height))
     if hints.shape != (len(store), 2, height, width):
         raise InputError(f"sequence {sequence.name!r}: {hints.shape[0]} stereo hints for {len(store)} frames")
     return hints
@@ -123,13 +123,13 @@ def _pose_hints_of(sequence: StereoSequence, store: FrameStore, cached: Path | N
     """The pose hints of ``store``'s consecutive frames, ``(n-1,4,4)`` float64, from (and to) the cache file
     named ``cached`` plus a suffix when given."""
     path = None if cached is None else cached.with_name(f"{cached.name}-posehints-v{POSE_HINTS_VERSION}.npy")
-    hints = _cached_array(path, lambda: sequence_pose_hints(sequence, store.frame_indices))
+    hints = cached_array(path, lambda: sequence_pose_hints(sequence, store.frame_indices))
     if hints.shape != (len(store) - 1, 4, 4):
         raise InputError(f"sequence {sequence.name!r}: {hints.shape[0]} pose hints for {len(store)} frames")
     return hints
 
 
-def _cached_array(path: Path | None, compute: Callable[[], np.ndarray]) -> np.ndarray:
+def cached_array(path: Path | None, compute: Callable[[], np.ndarray]) -> np.ndarray:
     """The array saved at ``path`` (memory-mapped), or ``compute()``'s, then saved there atomically (``path``
     None: no cache)."""
     if path is not None and path.is_file():

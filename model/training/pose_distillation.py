@@ -4,7 +4,8 @@ Training the whole framework costs 1.3 to 2 s a step on the 2-core CPU, most of 
 Generator and the image syntheses, and the pose hints (:mod:`model.training.pose_hints`) then add one more
 term among many. F2FPE's pose, though, reads only the IFG's flow and the intrinsics: with DIS as the IFG (no
 weights) the flow of every training pair can be computed once and cached, and the encoder and pose estimator
-trained on the hints by themselves, at about a hundredth of the cost of a framework step. DepthNet, the IFG
+trained on the hints by themselves: a step of 32 pairs takes about 0.25 s on that CPU, a tenth of a framework
+step's cost per pair (1.3 to 2 s for 16 pairs, both directions of 4 windows of 3 frames). DepthNet, the IFG
 and the Final Flow Generator keep the starting checkpoint's weights (the FFG then reads features the encoder
 has moved away from; only training uses its flow).
 
@@ -29,6 +30,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
+from model.atomic import atomic_write_text
 from model.checkpoint import checkpoint_config, load_state_strict, read_checkpoint, save_checkpoint
 from model.errors import InputError
 from model.geometry import pose_vector_to_matrix, rotation_angle, se3_inverse
@@ -36,7 +38,7 @@ from model.mirror import mirrored_intrinsics, mirrored_motion_from_left
 from model.networks.framework import VOFramework
 from model.sequence import StereoSequence
 from model.training.config import TrainConfig
-from model.training.data import FrameStore
+from model.training.data import FrameStore, cached_array
 from model.training.objective import pose_hint_term
 from model.training.weight_average import WeightAverage
 
@@ -82,27 +84,25 @@ def pair_flows(ifg: torch.nn.Module, store: FrameStore, batch_size: int = 16) ->
     path = None
     if store.cache_prefix is not None:
         path = store.cache_prefix.with_name(f"{store.cache_prefix.name}-{_ifg_key(ifg)}-flows-v{FLOWS_VERSION}.npy")
-        if path.is_file():
-            flows = np.load(path, mmap_mode="r")
-            if flows.shape[0] == len(store) - 1:
-                return flows
     lefts = store.frames[:, 0]
     n = len(store)
-    out = np.empty((n - 1, 2, 2) + lefts.shape[1:3], dtype=np.float16)
-    for start in range(0, n - 1, batch_size):
-        stop = min(start + batch_size, n - 1)
-        a = torch.from_numpy(np.array(lefts[start:stop])).permute(0, 3, 1, 2).float() / 255.0
-        b = torch.from_numpy(np.array(lefts[start + 1:stop + 1])).permute(0, 3, 1, 2).float() / 255.0
-        with torch.no_grad():
-            out[start:stop, 0] = ifg(a, b).numpy()
-            out[start:stop, 1] = ifg(b, a).numpy()
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".partial")
-        with open(tmp, "wb") as f:
-            np.save(f, out)
-        tmp.replace(path)
-    return out
+
+    def compute() -> np.ndarray:
+        out = np.empty((n - 1, 2, 2) + lefts.shape[1:3], dtype=np.float16)
+        for start in range(0, n - 1, batch_size):
+            stop = min(start + batch_size, n - 1)
+            a = torch.from_numpy(np.array(lefts[start:stop])).permute(0, 3, 1, 2).float() / 255.0
+            b = torch.from_numpy(np.array(lefts[start + 1:stop + 1])).permute(0, 3, 1, 2).float() / 255.0
+            with torch.no_grad():
+                out[start:stop, 0] = ifg(a, b).numpy()
+                out[start:stop, 1] = ifg(b, a).numpy()
+        return out
+
+    flows = cached_array(path, compute)
+    if flows.shape != (n - 1, 2, 2) + lefts.shape[1:3]:
+        raise InputError(f"sequence {store.name!r}: cached flows {path} hold {flows.shape[0]} pairs for {n} frames",
+                         code="bad_cache")
+    return flows
 
 
 def _ifg_key(ifg: torch.nn.Module) -> str:
@@ -200,8 +200,7 @@ def distil_pose(net: VOFramework, train_config: TrainConfig, pairs: Distillation
     average = WeightAverage(net, config.weight_average)
     log_path = out / "distil_log.jsonl"
     log_path.unlink(missing_ok=True)
-    atomic_config = out / "distil_config.json"
-    atomic_config.write_text(config.model_dump_json(indent=2))
+    atomic_write_text(out / "distil_config.json", config.model_dump_json(indent=2))
     interval = config.steps / (config.halvings + 1)
     row: dict = {}
     if monitor is not None:  # the starting point

@@ -6,8 +6,10 @@ that the network learns. The classical estimator (:class:`model.classical.Classi
 training pair's motion from the stereo images alone (KLT tracks, stereo triangulation, PnP), with no ground
 truth and no learned part, far more precisely than the network: on the ten training drives of
 ``scripts/train_default.sh`` its moving steps are off by 4.9 mm and 0.013 deg on average, with no bias over
-0.003 deg per frame in any angle and 0.07 % in length (``scripts/pose_hint_error.py``), where the packaged
-default's training windows are off by 5.4 cm and 0.060 deg (``default.json``'s last training-log rows).
+0.003 deg per frame in any angle and 0.07 % in length (``scripts/pose_hint_error.py``), where the framework
+run under the packaged default left its training windows off by 5.4 cm and 0.060 deg (``default.json``'s last
+training-log rows; that log read angles below 0.026 deg high, see :func:`model.geometry_torch.rotation_angle`).
+:mod:`model.training.pose_distillation` trains F2FPE's pose path on the hints alone.
 Using an older method's output to supervise a learned one is Klodt and Vedaldi's idea (ECCV 2018,
 "Supervising the new with the old"); stereo hints (:mod:`model.training.stereo_hints`) do the same for
 DepthNet.
