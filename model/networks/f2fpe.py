@@ -232,6 +232,11 @@ class F2FPE(nn.Module):
             x = torch.cat([x, intrinsics_grid(K, *x.shape[-2:]).to(x.dtype)], dim=1)
         return self.encoder(x)
 
+    def pose_from_flow(self, initial_flow: torch.Tensor, K: torch.Tensor | None = None) -> torch.Tensor:
+        """The pose ``(B,6)`` of ``T_t_t1`` that the encoder and pose estimator read from an IFG flow
+        ``(B,2,H,W)`` pixels (see :meth:`encode`); what :meth:`forward` predicts for that flow."""
+        return self.pose_estimator(self.encode(initial_flow, K)[-1])
+
     def forward(self, img0: torch.Tensor, img1: torch.Tensor, K: torch.Tensor | None = None,
                 need_flow: bool = True) -> PoseNetOutput:
         initial_flow = self.ifg(img0, img1)

@@ -33,13 +33,13 @@ from pydantic import BaseModel, ConfigDict, Field
 from model.atomic import atomic_write_text
 from model.checkpoint import checkpoint_config, load_state_strict, read_checkpoint, save_checkpoint
 from model.errors import InputError
-from model.geometry import pose_vector_to_matrix, rotation_angle, se3_inverse
+from model.geometry import se3_inverse
 from model.mirror import mirrored_intrinsics, mirrored_motion_from_left
 from model.networks.framework import VOFramework
 from model.sequence import StereoSequence
 from model.training.config import TrainConfig
 from model.training.data import FrameStore, cached_array
-from model.training.objective import pose_hint_term
+from model.training.objective import pose_errors, pose_hint_term
 from model.training.weight_average import WeightAverage
 
 FLOWS_VERSION = 1
@@ -160,7 +160,7 @@ class DistillationPairs:
             flow[m] = flipped
             for i in np.flatnonzero(mirrored):
                 K[i] = mirrored_intrinsics(K[i], width)
-                T[i] = mirrored_motion_from_left(T[i], 0.0)
+            T[mirrored] = mirrored_motion_from_left(T[mirrored], 0.0)
         return flow, torch.from_numpy(K).float(), torch.from_numpy(T).float()
 
 
@@ -205,8 +205,7 @@ def distil_pose(net: VOFramework, train_config: TrainConfig, pairs: Distillation
     row: dict = {}
     if monitor is not None:  # the starting point
         row = {"step": 0, "lr": config.lr, **monitor_errors(net, monitor, config.rotation_m_per_rad)}
-        with open(log_path, "a") as fh:
-            fh.write(json.dumps(row) + "\n")
+        _append_row(log_path, row)
     t_last = time.perf_counter()
     net.train()
     for step in range(config.steps):
@@ -217,7 +216,7 @@ def distil_pose(net: VOFramework, train_config: TrainConfig, pairs: Distillation
         backward = rng.random(config.batch_size) < 0.5
         mirrored = rng.random(config.batch_size) < config.mirror_prob
         flow, K, T_hint = pairs.samples(picks, backward, mirrored)
-        pose = pose_net.pose_estimator(pose_net.encode(flow, K)[-1])
+        pose = pose_net.pose_from_flow(flow, K)
         loss = pose_hint_term(pose, T_hint, config.rotation_m_per_rad)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -231,8 +230,7 @@ def distil_pose(net: VOFramework, train_config: TrainConfig, pairs: Distillation
             if monitor is not None:
                 row.update(monitor_errors(net, monitor, config.rotation_m_per_rad))
                 net.train()
-            with open(log_path, "a") as fh:
-                fh.write(json.dumps(row) + "\n")
+            _append_row(log_path, row)
             t_last = time.perf_counter()
         if on_step is not None:
             on_step(done, config.steps)
@@ -241,6 +239,12 @@ def distil_pose(net: VOFramework, train_config: TrainConfig, pairs: Distillation
     save_checkpoint(out / "average.ckpt", net, train_config, config.steps, weights=average.state,
                     info=dict(run_info, weight_average_updates=average.updates))
     return DistillationResult(out / "last.ckpt", out / "average.ckpt", log_path, row)
+
+
+def _append_row(path: Path, row: dict) -> None:
+    """Append ``row`` to the JSON-lines log at ``path``."""
+    with open(path, "a") as fh:
+        fh.write(json.dumps(row) + "\n")
 
 
 @torch.no_grad()
@@ -255,17 +259,16 @@ def monitor_errors(net: VOFramework, pairs: DistillationPairs, rotation_m_per_ra
     for start in range(0, len(pairs), batch_size):
         rows = everything[start:start + batch_size]
         flow, K, _ = pairs.samples(rows, no[rows], no[rows])
-        poses.append(net.pose_net.pose_estimator(net.pose_net.encode(flow, K)[-1]))
+        poses.append(net.pose_net.pose_from_flow(flow, K))
     pose = torch.cat(poses)
-    T_pred = pose_vector_to_matrix(pose.double().numpy())
     errors = {"monitor_pose_hints": float(pose_hint_term(pose, torch.from_numpy(pairs.T_hint).float(),
                                                          rotation_m_per_rad))}
     for name, T_ref in (("hint", pairs.T_hint), ("truth", pairs.T_gt)):
         if not np.isfinite(T_ref).all():
             continue
-        E = se3_inverse(T_ref) @ T_pred
-        errors[f"monitor_{name}_translation_m"] = float(np.linalg.norm(E[:, :3, 3], axis=1).mean())
-        errors[f"monitor_{name}_rotation_deg"] = float(np.degrees(rotation_angle(E[:, :3, :3])).mean())
+        measured = pose_errors(pose[None], torch.from_numpy(T_ref)[None])
+        errors[f"monitor_{name}_translation_m"] = measured["translation_error_m"]
+        errors[f"monitor_{name}_rotation_deg"] = measured["rotation_error_deg"]
     return errors
 
 
