@@ -69,12 +69,20 @@ def test_stationary_hold_stops_the_drift_and_costs_moving_frames_at_most_the_ste
     assert settling and all(f["translation_m"] == 0.0 and f["rotation_deg"] > 0.0 for f in settling)
     assert held_result.info["rotation_only_frames"] == len(settling)
     moving_held, moving_free = moving_step_error(gt, held), moving_step_error(gt, free)
-    # Where the car moves, the hold changes only the frames it holds, and those only while the car creeps:
-    # the detector cannot tell a step of about a centimetre from a settling body (model/stationary.py), so
-    # the first frame of a stop may be held. That costs at most the held true steps (here one of 1.4 cm).
+    # Where the car moves, the hold changes only the frames it holds, and those only while the car creeps.
+    # The image test calls the last 1.4 cm step before the stop stationary; the network's step (1.2 cm)
+    # overrules it, and never a frame where the car stands still (model.stationary.confirm_stationary).
     true_steps = np.linalg.norm(gt.relative_motions()[:, :3, 3], axis=1)
+    overruled = [i for i, f in enumerate(held_result.frames[1:]) if f.get("image_motion") == "stationary"]
+    assert overruled and held_result.info["overruled_stationary_frames"] == len(overruled)
+    assert all(true_steps[i] >= 0.005 for i in overruled), true_steps[overruled]
+    held_still = [true_steps[i] for i, f in enumerate(held_result.frames[1:]) if f["stationary"]]
+    assert max(held_still) < 0.005, max(held_still)
+    # A body settling on its suspension cannot be told from a sub-centimetre step by the image
+    # (model/stationary.py), so a creeping frame may be held as rotating: here one of 0.4 cm as the car
+    # drives off. That costs at most the held true steps.
     held_pairs = [i for i, f in enumerate(held_result.frames[1:]) if f["stationary"] or f.get("motion") == "rotating"]
     held_moving = [true_steps[i] for i in held_pairs if true_steps[i] >= STILL_M]
-    assert len(held_moving) <= 2 and max(held_moving, default=0.0) < 0.02, held_moving
+    assert len(held_moving) <= 2 and max(held_moving, default=0.0) < 0.01, held_moving
     assert moving_held["mean_m"] <= moving_free["mean_m"] + sum(held_moving) / moving_held["pairs"] + 1e-6, (
         moving_held, moving_free)

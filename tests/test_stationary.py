@@ -7,7 +7,7 @@ import pytest
 
 from model.geometry import euler_to_matrix, make_transform
 from model.stationary import (CameraMotion, MotionEvidence, StationaryConfig, StationaryDetector,
-                              evidence_from_displacements, hold_step, is_stationary, median_parallax_px,
+                              confirm_stationary, evidence_from_displacements, hold_step, is_stationary, median_parallax_px,
                               motion_evidence, scale_intrinsics)
 from tests.stereo_scene import StreetRenderer, kitti_like_calibration
 
@@ -195,3 +195,22 @@ def test_hold_step_keeps_what_the_evidence_allows():
     np.testing.assert_array_equal(rotating[:3, :3], T[:3, :3])
     np.testing.assert_array_equal(rotating[:3, 3], 0.0)
     np.testing.assert_array_equal(hold_step(T, CameraMotion.MOVING), T)
+
+
+def test_a_stationary_verdict_stands_only_where_the_estimators_step_is_short(renderer):
+    # A slow last step before a stop: the image test calls it stationary, and the estimator's step overrules it.
+    still, creep = _view(renderer, seed=1), _view(renderer, z_m=0.01, seed=2)
+    assert is_stationary(motion_evidence(still, creep)), "1 cm forward barely moves the median corner"
+    limit = StationaryConfig().max_stationary_step_m
+    assert limit == pytest.approx(0.005)
+    step = make_transform(np.eye(3), [0.0, 0.0, 0.01])
+    assert confirm_stationary(CameraMotion.STATIONARY, step) is CameraMotion.MOVING
+    short = make_transform(euler_to_matrix([0.001, 0.0, 0.0]), [0.0, 0.0, 0.9 * limit])
+    assert confirm_stationary(CameraMotion.STATIONARY, short) is CameraMotion.STATIONARY
+    # a settling body's pitch reads as translation to a network, so its step cannot overrule ROTATING
+    assert confirm_stationary(CameraMotion.ROTATING, step) is CameraMotion.ROTATING
+    assert confirm_stationary(CameraMotion.MOVING, short) is CameraMotion.MOVING
+    assert confirm_stationary(CameraMotion.STATIONARY, step, StationaryConfig(max_stationary_step_m=0.05)) \
+        is CameraMotion.STATIONARY
+    with pytest.raises(ValueError, match="4,4"):
+        confirm_stationary(CameraMotion.STATIONARY, step[:3])
