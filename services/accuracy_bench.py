@@ -176,7 +176,8 @@ def run_accuracy_bench(checkpoint: Path, variants: Sequence[Path], sequences: Se
                               "moving": moving_step_error(gt, result.trajectory), "t_err_pct": report.t_err_pct,
                               "r_err_deg_per_100m": report.r_err_deg_per_100m,
                               "held_frames": int(sum(f.get("stationary", False) for f in result.frames)),
-                              "rotation_only_frames": int(sum(f.get("motion") == "rotating" for f in result.frames))}
+                              "rotation_only_frames": int(sum(f.get("motion") == "rotating" for f in result.frames)),
+                              "overruled_stationary_frames": int(sum("image_motion" in f for f in result.frames))}
             stationary.append(entry)
 
     summary = summarise(rows)
