@@ -8,9 +8,10 @@ the network input size; DepthNet, the Final Flow Generator and TAPE are not buil
 :meth:`Trajectory.from_relative`. When :mod:`model.stationary` judges the vehicle stationary, the step is
 held at the identity (``hold_stationary``, on by default), which the paper names as its failure case on
 KITTI 07; when it judges that the camera only rotated (a stopping car pitching on its suspension), the
-step keeps the network's rotation and its translation is zeroed. A "stationary" verdict stands only where the
-network's own step is shorter than 5 mm (:func:`model.stationary.confirm_stationary`): a slow last step before a
-stop barely moves the image, but the network sees it.
+step keeps the network's rotation and its translation is zeroed. The verdicts are checked by
+:func:`model.stationary.confirm_motion`: "stationary" stands only where the network's own step is shorter than
+5 mm (a slow last step before a stop barely moves the image, but the network sees it), and "rotating" right
+after "stationary" is the car pulling away, whose step is kept.
 
 With ``refine`` (beyond the paper, off by default) each network step's length is refined by direct photometric
 alignment of the pair with DepthNet's depth of its second frame (:mod:`model.pose_refinement`, ``length``
@@ -45,7 +46,7 @@ from model.networks.depth_net import disparity_to_depth
 from model.networks.framework import VOFramework
 from model.pose_refinement import RefinementConfig, refine_relative_poses, rgb_to_gray
 from model.sequence import StereoSequence
-from model.stationary import CameraMotion, StationaryDetector, confirm_stationary, hold_step
+from model.stationary import CameraMotion, StationaryDetector, confirm_motion, hold_step
 from model.training.config import TrainConfig
 from model.training.data import resize_rgb
 from model.training.trainer import resolve_device
@@ -105,8 +106,8 @@ class LearnedEstimator:
         with_depth: also run DepthNet on every left image; per-frame diagnostics then carry the median depth
             and ``depth_sink`` (if given) receives each depth map.
         hold_stationary: hold the pose when :class:`model.stationary.StationaryDetector` says the camera
-            stands still (and the network's step agrees, :func:`model.stationary.confirm_stationary`), and the
-            position when it says the camera only rotated.
+            stands still, and the position when it says the camera only rotated, as
+            :func:`model.stationary.confirm_motion` confirms it with the network's step.
         depth_sink: see :data:`DepthSink`.
         refine: refine each network pose by direct photometric alignment with DepthNet's depth of the pair's
             second frame (:mod:`model.pose_refinement`; beyond the paper, builds DepthNet).
@@ -153,6 +154,7 @@ class LearnedEstimator:
         stamps: list[float] = []
         frames: list[dict[str, Any]] = []
         steps: list[np.ndarray] = []
+        steps_motion: list[CameraMotion] = []  # the confirmed verdict of each step
         pending: list[_Pair] = []
         depth_queue: list[tuple[int, torch.Tensor]] = []
         prev: torch.Tensor | None = None
@@ -172,7 +174,8 @@ class LearnedEstimator:
                     steps_T, accepted = self._refine(net, pending, steps_T, K, calib)
                     refined += int(accepted.sum())
                 for pair, vector, T_net in zip(pending, poses, steps_T):
-                    motion = confirm_stationary(pair.motion, T_net)
+                    motion = confirm_motion(pair.motion, T_net, steps_motion[-1] if steps_motion else None)
+                    steps_motion.append(motion)
                     T = hold_step(T_net, motion)
                     steps.append(T)
                     frame = frames[len(steps)]
@@ -219,7 +222,7 @@ class LearnedEstimator:
             "mirror_average": self.mirror_average,
             "stationary_frames": int(sum(f["stationary"] for f in frames)),
             "rotation_only_frames": int(sum(f.get("motion") == CameraMotion.ROTATING.value for f in frames)),
-            "overruled_stationary_frames": int(sum("image_motion" in f for f in frames)),
+            "overruled_frames": int(sum("image_motion" in f for f in frames)),
             "network_pairs_per_s": len(steps) / network_s if network_s > 0 else None,
             "elapsed_s": elapsed,
         }

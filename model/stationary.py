@@ -43,14 +43,19 @@ translation.
 kitti-like stops, steps of 1.3-4.3 cm moved it by 0.08-0.15 px, as much as a settling body or tracking noise
 does, so the image test alone held them and lost their length. A pose network reads the whole image, the near
 road surface included, and its step tells the two apart. So an
-estimator with its own frame-to-frame step asks :func:`confirm_stationary`, which keeps a ``STATIONARY``
+estimator with its own frame-to-frame step asks :func:`confirm_motion`, which keeps a ``STATIONARY``
 verdict only when that step is shorter than ``max_stationary_step_m = 0.005`` (5 mm). Measured with the
 packaged default checkpoint on kitti-like drives 1000-1031 (192x640, 240 frames each; its pose path was
 distilled on 1000-1029): on the 1016 frames judged stationary while the car stood still, the network's step was at most
 2.9 mm (99th percentile 1.9 mm); on the 14 judged stationary while the car moved 1.3-4.3 cm, it said
 1.0-4.7 cm. :class:`model.inference.LearnedEstimator` asks it; TAPE's estimator, whose steps are far less
-accurate, keeps the image verdict alone. The check does not apply to ``ROTATING``: a network reads a settling body's pitch as up to a few
-centimetres of translation, which is why that verdict exists.
+accurate, keeps the image verdict alone. The step cannot overrule ``ROTATING``: a network reads a settling
+body's pitch as up to a few centimetres of translation, which is why that verdict exists. What
+:func:`confirm_motion` does change is a ``ROTATING`` pair right after a ``STATIONARY`` one, which it reads as
+``MOVING``: a car that has stood still pitches again when it pulls away, and its first steps are too short to
+show parallax. On the same drives 13 of the 14 such frames were the car driving off by 1.6-5.5 mm (the
+network's step lengths within 3 mm of those), and on the one where it stood still the network's step was
+1.5 mm.
 
 Use :class:`StationaryDetector` for a stream (``update(left) -> bool``, or ``update_motion(left) ->
 CameraMotion`` with intrinsics), :func:`motion_evidence` with
@@ -81,7 +86,7 @@ class StationaryConfig:
         corner_quality: ``qualityLevel`` of ``cv2.goodFeaturesToTrack`` (relative to the best corner).
         min_corner_distance_px: minimum spacing of reference corners, pixels.
         max_forward_backward_px: a track whose backward track misses its start by more is dropped, pixels.
-        max_stationary_step_m: :func:`confirm_stationary` overrules a ``STATIONARY`` verdict when the
+        max_stationary_step_m: :func:`confirm_motion` overrules a ``STATIONARY`` verdict when the
             estimator's own step is at least this long, metres.
     """
 
@@ -281,16 +286,22 @@ def hold_step(T_t_t1: np.ndarray, motion: CameraMotion) -> np.ndarray:
     return held
 
 
-def confirm_stationary(motion: CameraMotion, T_t_t1: np.ndarray,
-                       config: StationaryConfig | None = None) -> CameraMotion:
-    """The image verdict checked against the estimator's own step ``T_t_t1 (4,4)`` (translation in metres):
-    ``STATIONARY`` becomes ``MOVING`` when the step is at least ``config.max_stationary_step_m`` long; other
-    verdicts pass unchanged (see the module docstring)."""
+def confirm_motion(motion: CameraMotion, T_t_t1: np.ndarray, previous: CameraMotion | None,
+                   config: StationaryConfig | None = None) -> CameraMotion:
+    """The detector's verdict on a frame pair, checked against the estimator's own step ``T_t_t1 (4,4)``
+    (translation in metres) and the confirmed verdict on the pair before (``None`` for the first pair):
+
+    * ``STATIONARY`` becomes ``MOVING`` when the step is at least ``config.max_stationary_step_m`` long;
+    * ``ROTATING`` becomes ``MOVING`` right after a ``STATIONARY`` pair: the car is pulling away;
+    * other verdicts pass unchanged (see the module docstring).
+    """
     config = config or StationaryConfig()
     T_t_t1 = np.asarray(T_t_t1)
     if T_t_t1.shape != (4, 4):
         raise ValueError(f"expected a (4,4) transform, got {T_t_t1.shape}")
     if motion is CameraMotion.STATIONARY and np.linalg.norm(T_t_t1[:3, 3]) >= config.max_stationary_step_m:
+        return CameraMotion.MOVING
+    if motion is CameraMotion.ROTATING and previous is CameraMotion.STATIONARY:
         return CameraMotion.MOVING
     return motion
 

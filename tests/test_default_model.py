@@ -71,18 +71,22 @@ def test_stationary_hold_stops_the_drift_and_costs_moving_frames_at_most_the_ste
     moving_held, moving_free = moving_step_error(gt, held), moving_step_error(gt, free)
     # Where the car moves, the hold changes only the frames it holds, and those only while the car creeps.
     # The image test calls the last 1.4 cm step before the stop stationary; the network's step (1.2 cm)
-    # overrules it, and never a frame where the car stands still (model.stationary.confirm_stationary).
+    # overrules it, and never a frame where the car stands still; the first step as the car pulls away
+    # (4 mm) reads as rotation alone after standing still, and is kept (model.stationary.confirm_motion).
     true_steps = np.linalg.norm(gt.relative_motions()[:, :3, 3], axis=1)
-    overruled = [i for i, f in enumerate(held_result.frames[1:]) if f.get("image_motion") == "stationary"]
-    assert overruled and held_result.info["overruled_stationary_frames"] == len(overruled)
-    assert all(true_steps[i] >= 0.005 for i in overruled), true_steps[overruled]
+    image_verdicts = [f.get("image_motion") for f in held_result.frames[1:]]
+    assert held_result.info["overruled_frames"] == sum(v is not None for v in image_verdicts)
+    overruled_still = [i for i, v in enumerate(image_verdicts) if v == "stationary"]
+    assert overruled_still and all(true_steps[i] >= 0.005 for i in overruled_still), true_steps[overruled_still]
+    pulling_away = [i for i, v in enumerate(image_verdicts) if v == "rotating"]
+    assert pulling_away and all(true_steps[i] >= STILL_M for i in pulling_away), true_steps[pulling_away]
     held_still = [true_steps[i] for i, f in enumerate(held_result.frames[1:]) if f["stationary"]]
     assert max(held_still) < 0.005, max(held_still)
     # A body settling on its suspension cannot be told from a sub-centimetre step by the image
-    # (model/stationary.py), so a creeping frame may be held as rotating: here one of 0.4 cm as the car
-    # drives off. That costs at most the held true steps.
+    # (model/stationary.py), so a creeping frame may still be held as rotating: that costs at most the held
+    # true steps.
     held_pairs = [i for i, f in enumerate(held_result.frames[1:]) if f["stationary"] or f.get("motion") == "rotating"]
     held_moving = [true_steps[i] for i in held_pairs if true_steps[i] >= STILL_M]
-    assert len(held_moving) <= 2 and max(held_moving, default=0.0) < 0.01, held_moving
+    assert len(held_moving) <= 1 and max(held_moving, default=0.0) < 0.01, held_moving
     assert moving_held["mean_m"] <= moving_free["mean_m"] + sum(held_moving) / moving_held["pairs"] + 1e-6, (
         moving_held, moving_free)

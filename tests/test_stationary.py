@@ -7,7 +7,7 @@ import pytest
 
 from model.geometry import euler_to_matrix, make_transform
 from model.stationary import (CameraMotion, MotionEvidence, StationaryConfig, StationaryDetector,
-                              confirm_stationary, evidence_from_displacements, hold_step, is_stationary, median_parallax_px,
+                              confirm_motion, evidence_from_displacements, hold_step, is_stationary, median_parallax_px,
                               motion_evidence, scale_intrinsics)
 from tests.stereo_scene import StreetRenderer, kitti_like_calibration
 
@@ -204,13 +204,28 @@ def test_a_stationary_verdict_stands_only_where_the_estimators_step_is_short(ren
     limit = StationaryConfig().max_stationary_step_m
     assert limit == pytest.approx(0.005)
     step = make_transform(np.eye(3), [0.0, 0.0, 0.01])
-    assert confirm_stationary(CameraMotion.STATIONARY, step) is CameraMotion.MOVING
     short = make_transform(euler_to_matrix([0.001, 0.0, 0.0]), [0.0, 0.0, 0.9 * limit])
-    assert confirm_stationary(CameraMotion.STATIONARY, short) is CameraMotion.STATIONARY
+    moving, stationary, rotating = CameraMotion.MOVING, CameraMotion.STATIONARY, CameraMotion.ROTATING
+    assert confirm_motion(stationary, step, moving) is moving
+    assert confirm_motion(stationary, short, moving) is stationary
     # a settling body's pitch reads as translation to a network, so its step cannot overrule ROTATING
-    assert confirm_stationary(CameraMotion.ROTATING, step) is CameraMotion.ROTATING
-    assert confirm_stationary(CameraMotion.MOVING, short) is CameraMotion.MOVING
-    assert confirm_stationary(CameraMotion.STATIONARY, step, StationaryConfig(max_stationary_step_m=0.05)) \
-        is CameraMotion.STATIONARY
+    assert confirm_motion(rotating, step, moving) is rotating
+    assert confirm_motion(rotating, step, rotating) is rotating
+    assert confirm_motion(moving, short, stationary) is moving
+    assert confirm_motion(stationary, step, None, StationaryConfig(max_stationary_step_m=0.05)) is stationary
     with pytest.raises(ValueError, match="4,4"):
-        confirm_stationary(CameraMotion.STATIONARY, step[:3])
+        confirm_motion(stationary, step[:3], None)
+
+
+def test_pitching_after_standing_still_is_pulling_away(renderer):
+    """After a stationary frame, a pitch the image reads as rotation alone is the car driving off: its first
+    steps are too short to show parallax, so the confirmed verdict is moving and the estimator keeps the step."""
+    det = StationaryDetector(K=_K(renderer))
+    det.update_motion(_view(renderer, seed=1))
+    assert det.update_motion(_view(renderer, seed=2)) is CameraMotion.STATIONARY
+    pulling_away = det.update_motion(_view(renderer, z_m=0.003, pitch_deg=-0.3, seed=3))
+    assert pulling_away is CameraMotion.ROTATING
+    step = make_transform(euler_to_matrix(np.radians([-0.3, 0.0, 0.0])), [0.0, 0.0, 0.003])
+    assert confirm_motion(pulling_away, step, CameraMotion.STATIONARY) is CameraMotion.MOVING
+    # the overruled stationary verdict before a settling pitch does not count as standing still
+    assert confirm_motion(pulling_away, step, CameraMotion.MOVING) is CameraMotion.ROTATING
