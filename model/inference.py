@@ -8,10 +8,9 @@ the network input size; DepthNet, the Final Flow Generator and TAPE are not buil
 :meth:`Trajectory.from_relative`. When :mod:`model.stationary` judges the vehicle stationary, the step is
 held at the identity (``hold_stationary``, on by default), which the paper names as its failure case on
 KITTI 07; when it judges that the camera only rotated (a stopping car pitching on its suspension), the
-step keeps the network's rotation and its translation is zeroed. The verdicts are checked by
-:func:`model.stationary.confirm_motion`: "stationary" stands only where the network's own step is shorter than
-5 mm (a slow last step before a stop barely moves the image, but the network sees it), and "rotating" right
-after "stationary" is the car pulling away, whose step is kept.
+step keeps the network's rotation and its translation is zeroed. The first "stationary" verdict of a stop
+stands only where the network's own step is shorter than 5 mm (:func:`model.stationary.confirm_motion`): a
+slow last step before a stop barely moves the image, but the network sees it.
 
 With ``refine`` (beyond the paper, off by default) each network step's length is refined by direct photometric
 alignment of the pair with DepthNet's depth of its second frame (:mod:`model.pose_refinement`, ``length``
@@ -106,8 +105,8 @@ class LearnedEstimator:
         with_depth: also run DepthNet on every left image; per-frame diagnostics then carry the median depth
             and ``depth_sink`` (if given) receives each depth map.
         hold_stationary: hold the pose when :class:`model.stationary.StationaryDetector` says the camera
-            stands still, and the position when it says the camera only rotated, as
-            :func:`model.stationary.confirm_motion` confirms it with the network's step.
+            stands still, and the position when it says the camera only rotated; the first "stationary" of a
+            stop is checked against the network's step (:func:`model.stationary.confirm_motion`).
         depth_sink: see :data:`DepthSink`.
         refine: refine each network pose by direct photometric alignment with DepthNet's depth of the pair's
             second frame (:mod:`model.pose_refinement`; beyond the paper, builds DepthNet).
@@ -154,7 +153,7 @@ class LearnedEstimator:
         stamps: list[float] = []
         frames: list[dict[str, Any]] = []
         steps: list[np.ndarray] = []
-        steps_motion: list[CameraMotion] = []  # the confirmed verdict of each step
+        image_motions: list[CameraMotion] = []  # the detector's verdict on each step so far
         pending: list[_Pair] = []
         depth_queue: list[tuple[int, torch.Tensor]] = []
         prev: torch.Tensor | None = None
@@ -174,8 +173,8 @@ class LearnedEstimator:
                     steps_T, accepted = self._refine(net, pending, steps_T, K, calib)
                     refined += int(accepted.sum())
                 for pair, vector, T_net in zip(pending, poses, steps_T):
-                    motion = confirm_motion(pair.motion, T_net, steps_motion[-1] if steps_motion else None)
-                    steps_motion.append(motion)
+                    motion = confirm_motion(pair.motion, T_net, image_motions[-1] if image_motions else None)
+                    image_motions.append(pair.motion)
                     T = hold_step(T_net, motion)
                     steps.append(T)
                     frame = frames[len(steps)]

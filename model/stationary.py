@@ -48,14 +48,20 @@ verdict only when that step is shorter than ``max_stationary_step_m = 0.005`` (5
 packaged default checkpoint on kitti-like drives 1000-1031 (192x640, 240 frames each; its pose path was
 distilled on 1000-1029): on the 1016 frames judged stationary while the car stood still, the network's step was at most
 2.9 mm (99th percentile 1.9 mm); on the 14 judged stationary while the car moved 1.3-4.3 cm, it said
-1.0-4.7 cm. :class:`model.inference.LearnedEstimator` asks it; TAPE's estimator, whose steps are far less
-accurate, keeps the image verdict alone. The step cannot overrule ``ROTATING``: a network reads a settling
-body's pitch as up to a few centimetres of translation, which is why that verdict exists. What
-:func:`confirm_motion` does change is a ``ROTATING`` pair right after a ``STATIONARY`` one, which it reads as
-``MOVING``: a car that has stood still pitches again when it pulls away, and its first steps are too short to
-show parallax. On the same drives 13 of the 14 such frames were the car driving off by 1.6-5.5 mm (the
-network's step lengths within 3 mm of those), and on the one where it stood still the network's step was
-1.5 mm.
+1.0-4.7 cm. Only the first frame of a stop is checked (the one after a frame not judged stationary): the
+creep is held back against the still reference, so it shows only there, and a network that is off on an
+unfamiliar rig cannot undo a whole stop. On malaga-like drives the default network, before fine-tuning,
+says up to 29 cm on frames where the car stands still; checked on every frame, the hold let one stop
+drift by 30 cm. :class:`model.inference.LearnedEstimator` asks :func:`confirm_motion`; TAPE's estimator,
+whose steps are far less accurate, keeps the image verdict alone. The step cannot overrule ``ROTATING``: a
+network reads a settling body's pitch as up to a few centimetres of translation, which is why that verdict
+exists.
+
+**Pulling away.** A car that has stood still pitches again when it pulls away, and its first steps are too
+short to show parallax, so the detector reads ``ROTATING`` after at least two ``STATIONARY`` verdicts as
+``MOVING``. On kitti-like drives 1000-1031 13 of the 14 frames judged rotating right after a stationary one
+were the car driving off by 1.6-5.5 mm (the network's step lengths within 3 mm of those); the one where it
+stood still came after a single stationary frame, a creeping step.
 
 Use :class:`StationaryDetector` for a stream (``update(left) -> bool``, or ``update_motion(left) ->
 CameraMotion`` with intrinsics), :func:`motion_evidence` with
@@ -289,19 +295,15 @@ def hold_step(T_t_t1: np.ndarray, motion: CameraMotion) -> np.ndarray:
 def confirm_motion(motion: CameraMotion, T_t_t1: np.ndarray, previous: CameraMotion | None,
                    config: StationaryConfig | None = None) -> CameraMotion:
     """The detector's verdict on a frame pair, checked against the estimator's own step ``T_t_t1 (4,4)``
-    (translation in metres) and the confirmed verdict on the pair before (``None`` for the first pair):
-
-    * ``STATIONARY`` becomes ``MOVING`` when the step is at least ``config.max_stationary_step_m`` long;
-    * ``ROTATING`` becomes ``MOVING`` right after a ``STATIONARY`` pair: the car is pulling away;
-    * other verdicts pass unchanged (see the module docstring).
-    """
+    (translation in metres): ``STATIONARY`` becomes ``MOVING`` when it opens a stop (``previous``, the
+    detector's verdict on the pair before, is not ``STATIONARY``; ``None`` for the first pair) and the step is
+    at least ``config.max_stationary_step_m`` long. Other verdicts pass unchanged (see the module docstring)."""
     config = config or StationaryConfig()
     T_t_t1 = np.asarray(T_t_t1)
     if T_t_t1.shape != (4, 4):
         raise ValueError(f"expected a (4,4) transform, got {T_t_t1.shape}")
-    if motion is CameraMotion.STATIONARY and np.linalg.norm(T_t_t1[:3, 3]) >= config.max_stationary_step_m:
-        return CameraMotion.MOVING
-    if motion is CameraMotion.ROTATING and previous is CameraMotion.STATIONARY:
+    if motion is CameraMotion.STATIONARY and previous is not CameraMotion.STATIONARY \
+            and np.linalg.norm(T_t_t1[:3, 3]) >= config.max_stationary_step_m:
         return CameraMotion.MOVING
     return motion
 
@@ -329,8 +331,9 @@ class StationaryDetector:
       too slow to show parallax in one frame adds up until it does.
 
     Both move to the current frame when it is judged moving (and has enough corners of its own); the still
-    reference alone moves when it is judged rotating. Frames without texture (black or uniform images)
-    change neither, and never count as stationary.
+    reference alone moves when it is judged rotating. A frame that would be judged rotating after two or more
+    judged stationary is judged moving: the car is pulling away. Frames without texture (black or uniform
+    images) change neither, and never count as stationary.
 
     Args:
         config: the thresholds.
@@ -348,11 +351,13 @@ class StationaryDetector:
         self.last_evidence: MotionEvidence | None = None
         self._still: _Reference | None = None
         self._position: _Reference | None = None
+        self._stationary_run = 0  # consecutive stationary verdicts up to the previous frame
 
     def reset(self) -> None:
         """Forget the references (e.g. at a sequence boundary)."""
         self.last_evidence = None
         self._still = self._position = None
+        self._stationary_run = 0
 
     def update(self, left: np.ndarray) -> bool:
         """Feed the next left image; True if the camera is judged stationary (see :meth:`update_motion`)."""
@@ -361,6 +366,12 @@ class StationaryDetector:
     def update_motion(self, left: np.ndarray) -> CameraMotion:
         """Feed the next left image (``(H,W)`` uint8 gray or ``(H,W,3)`` uint8 RGB) and classify the camera's
         motion (always ``MOVING`` for the first frame)."""
+        motion = self._classify(left)
+        self._stationary_run = self._stationary_run + 1 if motion is CameraMotion.STATIONARY else 0
+        return motion
+
+    def _classify(self, left: np.ndarray) -> CameraMotion:
+        """:meth:`update_motion` before its verdict is counted; moves the references."""
         cfg = self.config
         still = self._still
         if still is not None and still.raw.shape == left.shape and np.array_equal(still.raw, left):
@@ -382,6 +393,8 @@ class StationaryDetector:
                 evidence = replace(evidence, median_parallax_px=parallax)
         self.last_evidence = evidence
         motion = classify_motion(evidence, cfg)
+        if motion is CameraMotion.ROTATING and self._stationary_run >= 2:
+            motion = CameraMotion.MOVING  # pulling away: the body pitches before the steps show parallax
         if motion is not CameraMotion.STATIONARY:
             corners = detect_corners(cur, cfg)
             if len(corners) >= cfg.min_points:

@@ -207,10 +207,13 @@ def test_a_stationary_verdict_stands_only_where_the_estimators_step_is_short(ren
     short = make_transform(euler_to_matrix([0.001, 0.0, 0.0]), [0.0, 0.0, 0.9 * limit])
     moving, stationary, rotating = CameraMotion.MOVING, CameraMotion.STATIONARY, CameraMotion.ROTATING
     assert confirm_motion(stationary, step, moving) is moving
+    assert confirm_motion(stationary, step, rotating) is moving
+    assert confirm_motion(stationary, step, None) is moving
     assert confirm_motion(stationary, short, moving) is stationary
+    # only the first frame of a stop: inside it the image verdict stands, whatever the estimator says
+    assert confirm_motion(stationary, step, stationary) is stationary
     # a settling body's pitch reads as translation to a network, so its step cannot overrule ROTATING
     assert confirm_motion(rotating, step, moving) is rotating
-    assert confirm_motion(rotating, step, rotating) is rotating
     assert confirm_motion(moving, short, stationary) is moving
     assert confirm_motion(stationary, step, None, StationaryConfig(max_stationary_step_m=0.05)) is stationary
     with pytest.raises(ValueError, match="4,4"):
@@ -218,14 +221,16 @@ def test_a_stationary_verdict_stands_only_where_the_estimators_step_is_short(ren
 
 
 def test_pitching_after_standing_still_is_pulling_away(renderer):
-    """After a stationary frame, a pitch the image reads as rotation alone is the car driving off: its first
-    steps are too short to show parallax, so the confirmed verdict is moving and the estimator keeps the step."""
+    """After two or more stationary frames, a pitch the image reads as rotation alone is the car driving off:
+    its first steps are too short to show parallax, so the detector says moving and the estimator keeps the step."""
+    pulling_away = _view(renderer, z_m=0.003, pitch_deg=-0.3, seed=9)
     det = StationaryDetector(K=_K(renderer))
     det.update_motion(_view(renderer, seed=1))
+    assert [det.update_motion(_view(renderer, seed=s)) for s in (2, 3)] == [CameraMotion.STATIONARY] * 2
+    assert det.update_motion(pulling_away) is CameraMotion.MOVING
+    assert det.last_evidence.median_parallax_px < StationaryConfig().max_median_parallax_px  # rotation-like
+    # after a single stationary frame (a creeping step that settles) the same pitch reads as rotation alone
+    det.reset()
+    det.update_motion(_view(renderer, seed=1))
     assert det.update_motion(_view(renderer, seed=2)) is CameraMotion.STATIONARY
-    pulling_away = det.update_motion(_view(renderer, z_m=0.003, pitch_deg=-0.3, seed=3))
-    assert pulling_away is CameraMotion.ROTATING
-    step = make_transform(euler_to_matrix(np.radians([-0.3, 0.0, 0.0])), [0.0, 0.0, 0.003])
-    assert confirm_motion(pulling_away, step, CameraMotion.STATIONARY) is CameraMotion.MOVING
-    # the overruled stationary verdict before a settling pitch does not count as standing still
-    assert confirm_motion(pulling_away, step, CameraMotion.MOVING) is CameraMotion.ROTATING
+    assert det.update_motion(pulling_away) is CameraMotion.ROTATING
