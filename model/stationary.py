@@ -48,9 +48,9 @@ verdict only when that step is shorter than ``max_stationary_step_m = 0.005`` (5
 packaged default checkpoint on kitti-like drives 1000-1031 (192x640, 240 frames each; its pose path was
 distilled on 1000-1029): on the 1016 frames judged stationary while the car stood still, the network's step was at most
 2.9 mm (99th percentile 1.9 mm); on the 14 judged stationary while the car moved 1.3-4.3 cm, it said
-1.0-4.7 cm. Only the first frame of a stop is checked (the one after a frame not judged stationary): the
-creep is held back against the still reference, so it shows only there, and a network that is off on an
-unfamiliar rig cannot undo a whole stop. On malaga-like drives the default network, before fine-tuning,
+1.0-4.7 cm. Only a frame judged stationary right after one judged moving is checked: the creep is held back
+against the still reference, so it shows only there, and a network that is off on an unfamiliar rig cannot
+undo a whole stop. On malaga-like drives the default network, before fine-tuning,
 says up to 29 cm on frames where the car stands still; checked on every frame, the hold let one stop
 drift by 30 cm. :class:`model.inference.LearnedEstimator` asks :func:`confirm_motion`; TAPE's estimator,
 whose steps are far less accurate, keeps the image verdict alone. The step cannot overrule ``ROTATING``: a
@@ -295,14 +295,14 @@ def hold_step(T_t_t1: np.ndarray, motion: CameraMotion) -> np.ndarray:
 def confirm_motion(motion: CameraMotion, T_t_t1: np.ndarray, previous: CameraMotion | None,
                    config: StationaryConfig | None = None) -> CameraMotion:
     """The detector's verdict on a frame pair, checked against the estimator's own step ``T_t_t1 (4,4)``
-    (translation in metres): ``STATIONARY`` becomes ``MOVING`` when it opens a stop (``previous``, the
-    detector's verdict on the pair before, is not ``STATIONARY``; ``None`` for the first pair) and the step is
-    at least ``config.max_stationary_step_m`` long. Other verdicts pass unchanged (see the module docstring)."""
+    (translation in metres): ``STATIONARY`` becomes ``MOVING`` when it follows motion (``previous``, the
+    detector's verdict on the pair before, is ``MOVING``, or ``None`` for the first pair) and the step is at
+    least ``config.max_stationary_step_m`` long. Other verdicts pass unchanged (see the module docstring)."""
     config = config or StationaryConfig()
     T_t_t1 = np.asarray(T_t_t1)
     if T_t_t1.shape != (4, 4):
         raise ValueError(f"expected a (4,4) transform, got {T_t_t1.shape}")
-    if motion is CameraMotion.STATIONARY and previous is not CameraMotion.STATIONARY \
+    if motion is CameraMotion.STATIONARY and previous in (CameraMotion.MOVING, None) \
             and np.linalg.norm(T_t_t1[:3, 3]) >= config.max_stationary_step_m:
         return CameraMotion.MOVING
     return motion
@@ -332,7 +332,7 @@ class StationaryDetector:
 
     Both move to the current frame when it is judged moving (and has enough corners of its own); the still
     reference alone moves when it is judged rotating. A frame that would be judged rotating after two or more
-    judged stationary is judged moving: the car is pulling away. Frames without texture (black or uniform
+    judged stationary is judged moving (the car is pulling away), but moves the references as a rotating one. Frames without texture (black or uniform
     images) change neither, and never count as stationary.
 
     Args:
@@ -393,14 +393,16 @@ class StationaryDetector:
                 evidence = replace(evidence, median_parallax_px=parallax)
         self.last_evidence = evidence
         motion = classify_motion(evidence, cfg)
-        if motion is CameraMotion.ROTATING and self._stationary_run >= 2:
-            motion = CameraMotion.MOVING  # pulling away: the body pitches before the steps show parallax
         if motion is not CameraMotion.STATIONARY:
             corners = detect_corners(cur, cfg)
             if len(corners) >= cfg.min_points:
                 self._still = _Reference(left.copy(), cur, corners)
                 if motion is CameraMotion.MOVING:
                     self._position = self._still
+        if motion is CameraMotion.ROTATING and self._stationary_run >= 2:
+            # pulling away: the body pitches before the steps show parallax. The position reference stays,
+            # so the next short steps add up against it.
+            return CameraMotion.MOVING
         return motion
 
 

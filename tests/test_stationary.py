@@ -207,11 +207,11 @@ def test_a_stationary_verdict_stands_only_where_the_estimators_step_is_short(ren
     short = make_transform(euler_to_matrix([0.001, 0.0, 0.0]), [0.0, 0.0, 0.9 * limit])
     moving, stationary, rotating = CameraMotion.MOVING, CameraMotion.STATIONARY, CameraMotion.ROTATING
     assert confirm_motion(stationary, step, moving) is moving
-    assert confirm_motion(stationary, step, rotating) is moving
     assert confirm_motion(stationary, step, None) is moving
     assert confirm_motion(stationary, short, moving) is stationary
-    # only the first frame of a stop: inside it the image verdict stands, whatever the estimator says
+    # only right after motion: inside a stop the image verdict stands, whatever the estimator says
     assert confirm_motion(stationary, step, stationary) is stationary
+    assert confirm_motion(stationary, step, rotating) is stationary
     # a settling body's pitch reads as translation to a network, so its step cannot overrule ROTATING
     assert confirm_motion(rotating, step, moving) is rotating
     assert confirm_motion(moving, short, stationary) is moving
