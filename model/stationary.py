@@ -42,20 +42,22 @@ translation.
 **The estimator's own step.** The median corner hardly moves on a slow last step before a stop: on rendered
 kitti-like stops, steps of 1.3-4.3 cm moved it by 0.08-0.15 px, as much as a settling body or tracking noise
 does, so the image test alone held them and lost their length. A pose network reads the whole image, the near
-road surface included, and its step tells the two apart. So an
-estimator with its own frame-to-frame step asks :func:`confirm_motion`, which keeps a ``STATIONARY``
-verdict only when that step is shorter than ``max_stationary_step_m = 0.005`` (5 mm). Measured with the
-packaged default checkpoint on kitti-like drives 1000-1031 (192x640, 240 frames each; its pose path was
-distilled on 1000-1029): on the 1016 frames judged stationary while the car stood still, the network's step was at most
-2.9 mm (99th percentile 1.9 mm); on the 14 judged stationary while the car moved 1.3-4.3 cm, it said
-1.0-4.7 cm. Only a frame judged stationary right after one judged moving is checked: the creep is held back
-against the still reference, so it shows only there, and a network that is off on an unfamiliar rig cannot
-undo a whole stop. On malaga-like drives the default network, before fine-tuning,
-says up to 29 cm on frames where the car stands still; checked on every frame, the hold let one stop
-drift by 30 cm. :class:`model.inference.LearnedEstimator` asks :func:`confirm_motion`; TAPE's estimator,
-whose steps are far less accurate, keeps the image verdict alone. The step cannot overrule ``ROTATING``: a
-network reads a settling body's pitch as up to a few centimetres of translation, which is why that verdict
-exists.
+road surface included, and its step tells the two apart. So an estimator with its own frame-to-frame step asks
+:func:`confirm_motion`, which keeps a ``STATIONARY`` verdict right after a ``MOVING`` one only when that step is
+shorter than ``max_stationary_step_m = 0.005`` (5 mm). Measured with the packaged default checkpoint on
+kitti-like drives 1000-1031 (192x640, 240 frames each; its pose path was distilled on 1000-1029): on the 1016
+frames judged stationary while the car stood still, the network's step was at most 2.9 mm (99th percentile
+1.9 mm); on the 14 judged stationary while the car moved 1.3-4.3 cm, it said 1.0-4.7 cm.
+
+Only the frame after motion is checked: the creep is held back against the still reference, so it shows
+only there. Inside a stop the image verdict stands, so a network that is off on an unfamiliar rig cannot
+undo the whole stop, but it can still cost one: on the malaga-like bench drives, before fine-tuning, the
+default network says 0.6-29 cm on frames where the car stands still, the verdicts flip between moving and
+stationary inside the stops, and one stop drifted 21.9 cm with the check against 11.6 cm without it (the
+README's stops section has all three).
+:class:`model.inference.LearnedEstimator` asks :func:`confirm_motion`; TAPE's estimator, whose steps are far
+less accurate, keeps the image verdict alone. The step cannot overrule ``ROTATING``: a network reads a settling
+body's pitch as up to a few centimetres of translation, which is why that verdict exists.
 
 **Pulling away.** A car that has stood still pitches again when it pulls away, and its first steps are too
 short to show parallax, so the detector reads ``ROTATING`` after at least two ``STATIONARY`` verdicts as
@@ -332,8 +334,8 @@ class StationaryDetector:
 
     Both move to the current frame when it is judged moving (and has enough corners of its own); the still
     reference alone moves when it is judged rotating. A frame that would be judged rotating after two or more
-    judged stationary is judged moving (the car is pulling away), but moves the references as a rotating one. Frames without texture (black or uniform
-    images) change neither, and never count as stationary.
+    judged stationary is judged moving (the car is pulling away), but moves the references as a rotating one.
+    Frames without texture (black or uniform images) change neither, and never count as stationary.
 
     Args:
         config: the thresholds.
