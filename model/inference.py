@@ -79,12 +79,14 @@ def load_cached(checkpoint_path: str | Path, device: torch.device,
 
 
 class _Pair(NamedTuple):
-    """A queued frame pair: left images ``(3,h,w)`` in [0,1] at the network size, the stop detector's verdict,
-    and, for mirror averaging only, the horizontally flipped right images."""
+    """A queued frame pair: left images ``(3,h,w)`` in [0,1] at the network size, the stop detector's verdict
+    (and whether it saw byte-identical images), and, for mirror averaging only, the horizontally flipped right
+    images."""
 
     img_t: torch.Tensor
     img_t1: torch.Tensor
     motion: CameraMotion
+    identical: bool
     mirrored_t: torch.Tensor | None = None
     mirrored_t1: torch.Tensor | None = None
 
@@ -173,7 +175,8 @@ class LearnedEstimator:
                     steps_T, accepted = self._refine(net, pending, steps_T, K, calib)
                     refined += int(accepted.sum())
                 for pair, vector, T_net in zip(pending, poses, steps_T):
-                    motion = confirm_motion(pair.motion, T_net, image_motions[-1] if image_motions else None)
+                    motion = confirm_motion(pair.motion, T_net, image_motions[-1] if image_motions else None,
+                                            identical=pair.identical)
                     image_motions.append(pair.motion)
                     T = hold_step(T_net, motion)
                     steps.append(T)
@@ -200,7 +203,9 @@ class LearnedEstimator:
             stamps.append(float(frame.timestamp_s))
             frames.append({"index": int(frame.index), "stationary": False, "time_ms": 0.0})
             if prev is not None:
-                pending.append(_Pair(prev, img, motion, prev_mirrored, mirrored))
+                identical = detector is not None and detector.last_evidence is not None \
+                    and detector.last_evidence.identical
+                pending.append(_Pair(prev, img, motion, identical, prev_mirrored, mirrored))
             if self.with_depth:
                 depth_queue.append((len(indices) - 1, img))
             prev, prev_mirrored = img, mirrored

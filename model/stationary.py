@@ -295,16 +295,17 @@ def hold_step(T_t_t1: np.ndarray, motion: CameraMotion) -> np.ndarray:
 
 
 def confirm_motion(motion: CameraMotion, T_t_t1: np.ndarray, previous: CameraMotion | None,
-                   config: StationaryConfig | None = None) -> CameraMotion:
+                   identical: bool = False, config: StationaryConfig | None = None) -> CameraMotion:
     """The detector's verdict on a frame pair, checked against the estimator's own step ``T_t_t1 (4,4)``
     (translation in metres): ``STATIONARY`` becomes ``MOVING`` when it follows motion (``previous``, the
     detector's verdict on the pair before, is ``MOVING``, or ``None`` for the first pair) and the step is at
-    least ``config.max_stationary_step_m`` long. Other verdicts pass unchanged (see the module docstring)."""
+    least ``config.max_stationary_step_m`` long, unless the two images are ``identical`` (a duplicated frame is
+    proof of no motion). Other verdicts pass unchanged (see the module docstring)."""
     config = config or StationaryConfig()
     T_t_t1 = np.asarray(T_t_t1)
     if T_t_t1.shape != (4, 4):
         raise ValueError(f"expected a (4,4) transform, got {T_t_t1.shape}")
-    if motion is CameraMotion.STATIONARY and previous in (CameraMotion.MOVING, None) \
+    if motion is CameraMotion.STATIONARY and not identical and previous in (CameraMotion.MOVING, None) \
             and np.linalg.norm(T_t_t1[:3, 3]) >= config.max_stationary_step_m:
         return CameraMotion.MOVING
     return motion

@@ -215,7 +215,8 @@ def test_a_stationary_verdict_stands_only_where_the_estimators_step_is_short(ren
     # a settling body's pitch reads as translation to a network, so its step cannot overrule ROTATING
     assert confirm_motion(rotating, step, moving) is rotating
     assert confirm_motion(moving, short, stationary) is moving
-    assert confirm_motion(stationary, step, None, StationaryConfig(max_stationary_step_m=0.05)) is stationary
+    assert confirm_motion(stationary, step, None, config=StationaryConfig(max_stationary_step_m=0.05)) is stationary
+    assert confirm_motion(stationary, step, moving, identical=True) is stationary  # a duplicated frame
     with pytest.raises(ValueError, match="4,4"):
         confirm_motion(stationary, step[:3], None)
 
