@@ -8,9 +8,10 @@ the network input size; DepthNet, the Final Flow Generator and TAPE are not buil
 :meth:`Trajectory.from_relative`. When :mod:`model.stationary` judges the vehicle stationary, the step is
 held at the identity (``hold_stationary``, on by default), which the paper names as its failure case on
 KITTI 07; when it judges that the camera only rotated (a stopping car pitching on its suspension), the
-step keeps the network's rotation and its translation is zeroed. The first "stationary" verdict of a stop
-stands only where the network's own step is shorter than 5 mm (:func:`model.stationary.confirm_motion`): a
-slow last step before a stop barely moves the image, but the network sees it.
+step keeps the network's rotation and its translation is zeroed. A "stationary" verdict right after a
+"moving" one stands only where the network's own step is shorter than 5 mm
+(:func:`model.stationary.confirm_motion`): a slow last step before a stop barely moves the image, but the
+network sees it.
 
 With ``refine`` (beyond the paper, off by default) each network step's length is refined by direct photometric
 alignment of the pair with DepthNet's depth of its second frame (:mod:`model.pose_refinement`, ``length``
@@ -107,8 +108,8 @@ class LearnedEstimator:
         with_depth: also run DepthNet on every left image; per-frame diagnostics then carry the median depth
             and ``depth_sink`` (if given) receives each depth map.
         hold_stationary: hold the pose when :class:`model.stationary.StationaryDetector` says the camera
-            stands still, and the position when it says the camera only rotated; the first "stationary" of a
-            stop is checked against the network's step (:func:`model.stationary.confirm_motion`).
+            stands still, and the position when it says the camera only rotated; a "stationary" right after a
+            "moving" is checked against the network's step (:func:`model.stationary.confirm_motion`).
         depth_sink: see :data:`DepthSink`.
         refine: refine each network pose by direct photometric alignment with DepthNet's depth of the pair's
             second frame (:mod:`model.pose_refinement`; beyond the paper, builds DepthNet).
