@@ -81,13 +81,14 @@ def load_cached(checkpoint_path: str | Path, device: torch.device,
 
 class _Pair(NamedTuple):
     """A queued frame pair: left images ``(3,h,w)`` in [0,1] at the network size, the stop detector's verdict
-    (and whether it saw byte-identical images), and, for mirror averaging only, the horizontally flipped right
-    images."""
+    (whether it saw byte-identical images, and its verdict on the pair before, ``None`` for the first pair),
+    and, for mirror averaging only, the horizontally flipped right images."""
 
     img_t: torch.Tensor
     img_t1: torch.Tensor
     motion: CameraMotion
     identical: bool
+    previous_motion: CameraMotion | None
     mirrored_t: torch.Tensor | None = None
     mirrored_t1: torch.Tensor | None = None
 
@@ -156,10 +157,10 @@ class LearnedEstimator:
         stamps: list[float] = []
         frames: list[dict[str, Any]] = []
         steps: list[np.ndarray] = []
-        image_motions: list[CameraMotion] = []  # the detector's verdict on each step so far
         pending: list[_Pair] = []
         depth_queue: list[tuple[int, torch.Tensor]] = []
         prev: torch.Tensor | None = None
+        prev_pair_motion: CameraMotion | None = None  # the detector's verdict on the last queued pair
         prev_mirrored: torch.Tensor | None = None
         started = time.perf_counter()
         network_s = 0.0
@@ -176,9 +177,7 @@ class LearnedEstimator:
                     steps_T, accepted = self._refine(net, pending, steps_T, K, calib)
                     refined += int(accepted.sum())
                 for pair, vector, T_net in zip(pending, poses, steps_T):
-                    motion = confirm_motion(pair.motion, T_net, image_motions[-1] if image_motions else None,
-                                            identical=pair.identical)
-                    image_motions.append(pair.motion)
+                    motion = confirm_motion(pair.motion, T_net, pair.previous_motion, identical=pair.identical)
                     T = hold_step(T_net, motion)
                     steps.append(T)
                     frame = frames[len(steps)]
@@ -206,7 +205,8 @@ class LearnedEstimator:
             if prev is not None:
                 identical = detector is not None and detector.last_evidence is not None \
                     and detector.last_evidence.identical
-                pending.append(_Pair(prev, img, motion, identical, prev_mirrored, mirrored))
+                pending.append(_Pair(prev, img, motion, identical, prev_pair_motion, prev_mirrored, mirrored))
+                prev_pair_motion = motion
             if self.with_depth:
                 depth_queue.append((len(indices) - 1, img))
             prev, prev_mirrored = img, mirrored
