@@ -16,9 +16,9 @@ Estimators, each scored with the KITTI metric without alignment (stereo gives me
   labelled from its own config by :func:`variant_label`;
 * ``classical``: the OpenCV stereo VO.
 
-The ``stationary`` block compares F2FPE with and without the stationary hold on the kitti-like sequences:
-the drift during each ground-truth stop (:func:`model.stop_metrics.stop_drift_m`) and the error on moving
-frames (:func:`model.stop_metrics.moving_step_error`).
+The ``stationary`` block compares F2FPE with and without the stationary hold on every sequence (one entry
+each, with its preset and seed): the drift during each ground-truth stop (:func:`model.stop_metrics.stop_drift_m`)
+and the error on moving frames (:func:`model.stop_metrics.moving_step_error`).
 """
 
 from __future__ import annotations
@@ -165,10 +165,10 @@ def run_accuracy_bench(checkpoint: Path, variants: Sequence[Path], sequences: Se
                 on_result(name, sequence, result)
             if name == "F2FPE":
                 f2fpe_result = result
-        if spec.preset == "kitti-like" and f2fpe_result is not None:
+        if f2fpe_result is not None:
             no_hold = run(LearnedEstimator(checkpoint, device=device, hold_stationary=False), sequence,
                           f"F2FPE without stationary hold seed {spec.seed}")
-            entry: dict[str, Any] = {"seed": spec.seed, "stops": len(stops)}
+            entry: dict[str, Any] = {"preset": spec.preset, "seed": spec.seed, "stops": len(stops)}
             for key, result in (("hold", f2fpe_result), ("no_hold", no_hold)):
                 drifts = stop_drift_m(gt, result.trajectory)
                 report = evaluate(gt, result.trajectory, alignment="none")

@@ -58,7 +58,10 @@ def test_bench_scores_each_estimator_on_each_drive(tmp_path):
     assert kitti["classical"]["ate_rmse_m"] < kitti["F2FPE"]["ate_rmse_m"]
     assert [(row["row"], row["checkpoint"]) for row in report["ablation"]] == [
         ("Baseline", "baseline.ckpt"), ("F2FPE", "no_tape.ckpt"), ("F2FPE+TAPE", "default.ckpt")]
-    assert len(report["stationary"]) == 1 and set(report["stationary"][0]) >= {"hold", "no_hold"}
+    assert [(s["preset"], s["seed"]) for s in report["stationary"]] == [("kitti-like", 7), ("malaga-like", 8)]
+    for entry in report["stationary"]:
+        assert set(entry) >= {"hold", "no_hold"}
+        assert len(entry["hold"]["stop_drift_m"]) == len(entry["no_hold"]["stop_drift_m"]) == entry["stops"]
     assert len(report["plots"]) == 2 and all((tmp_path / "plots").glob("*.png"))
 
 
