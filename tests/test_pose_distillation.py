@@ -125,6 +125,15 @@ def test_distillation_fits_the_pose_path_to_the_hints_and_keeps_the_rest(street,
     (flows_file,) = cache.glob("*-flows-v*.npy")
     assert np.load(flows_file).shape == (street.length - 1, 2, 2, H, W)
 
+    # a second distillation from the first one's weights keeps the chain: the framework's steps and the
+    # first distillation's settings
+    more = DistillationConfig(steps=4, batch_size=4, lr=5e-4, halvings=0, log_every=4, seed=4)
+    again = distil_checkpoint(result.average, [street], tmp_path / "again", more, cache_dir=cache)
+    _, _, chained = load_framework(again.average, ("pose",))
+    assert chained["step"] == 4 and chained["info"]["distillation"] == more.model_dump(mode="json")
+    assert chained["info"]["start_step"] == payload["info"]["start_step"] == 3  # _tiny_checkpoint's step
+    assert chained["info"]["earlier_distillations"] == [config.model_dump(mode="json")]
+
 
 def test_distillation_needs_the_dis_ifg(street, tmp_path):
     start = _tiny_checkpoint(tmp_path / "pwc.ckpt", ifg="pwc")

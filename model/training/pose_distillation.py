@@ -294,7 +294,11 @@ def distil_checkpoint(checkpoint: str | Path, sequences: Sequence[StereoSequence
                       progress: Callable[[str, int, int], None] | None = None) -> DistillationResult:
     """:func:`distil_pose` from a trained checkpoint (its DepthNet, IFG, FFG and TAPE carried over) on
     ``sequences``, watched on ``monitor_sequences``; the checkpoint must use a weightless IFG (DIS), whose
-    flows do not change while the encoder learns."""
+    flows do not change while the encoder learns.
+
+    A start that was itself distilled continues the chain: ``info["start_step"]`` keeps the framework's
+    training steps, and ``info["earlier_distillations"]`` lists the settings of every distillation before this
+    one, first to last."""
     payload = read_checkpoint(checkpoint)
     train_config = checkpoint_config(payload, checkpoint)
     model_cfg = train_config.model
@@ -310,5 +314,9 @@ def distil_checkpoint(checkpoint: str | Path, sequences: Sequence[StereoSequence
     monitor = distillation_pairs(ifg, monitor_sequences, h, w, cache_dir) if monitor_sequences else None
     info = {"start": str(checkpoint), "start_step": int(payload.get("step", 0)),
             "sequences": [s.name for s in sequences], "monitor_sequences": [s.name for s in monitor_sequences]}
+    start_info = payload.get("info") or {}
+    if "distillation" in start_info:
+        info["start_step"] = int(start_info.get("start_step", 0))
+        info["earlier_distillations"] = [*start_info.get("earlier_distillations", []), start_info["distillation"]]
     on_step = None if progress is None else (lambda done, total: progress("steps", done, total))
     return distil_pose(net, train_config, pairs, out_dir, config, monitor, info, on_step)
