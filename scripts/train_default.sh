@@ -11,13 +11,14 @@
 #    0.995 per step, about the last 200 steps) in RUN/average.ckpt;
 # 3. renders kitti-like seeds 1010-1031 as well and distils the no-TAPE run's F2FPE pose path into the
 #    classical estimator's steps on seeds 1000-1029 (`tgvo distil`, model/training/pose_distillation.py),
-#    watching seeds 1030-1031 in its log;
-# 4. exports without optimiser state: the distilled no-TAPE run's averaged weights, the most accurate model
+#    watching seeds 1030-1031 in its log, for 4000 steps, then 3000 more from that run's averaged weights at
+#    half the learning rate;
+# 4. exports without optimiser state: the twice-distilled no-TAPE run's averaged weights, the most accurate model
 #    measured (see the README's accuracy section), to model/assets/default.ckpt, and the TAPE run's averaged
 #    weights to OUT/tape.ckpt, for `tgvo bench accuracy --variant OUT/tape.ckpt`.
 #
 # On 2 CPU cores each training run takes about 35-65 minutes (see model/assets/README.md), the distillation
-# about 16-23 minutes after 14 minutes of caching frames, pose hints and flows. A rerun on another
+# about 16-23 minutes after 14 minutes of caching frames, pose hints and flows, and its second part 7-9 minutes. A rerun on another
 # CPU does not repeat the shipped weights to the digit: torch picks its CPU kernels by instruction set, and
 # training amplifies their rounding differences (README, "One recipe, three runs").
 set -euo pipefail
@@ -48,7 +49,9 @@ for s in $(seq 1010 1031); do
 done
 tgvo distil --checkpoint "$OUT/cpu-notape/average.ckpt" "${DISTIL_DATA[@]}" "${MONITOR[@]}" \
   --out "$OUT/cpu-notape-distilled" --steps 4000 --cache "$OUT/cache"
+tgvo distil --checkpoint "$OUT/cpu-notape-distilled/average.ckpt" "${DISTIL_DATA[@]}" "${MONITOR[@]}" \
+  --out "$OUT/cpu-notape-distilled-more" --steps 3000 --lr 5e-5 --cache "$OUT/cache"
 INFO=(--info "data=synthetic kitti-like drives, 240 frames each, rendered at 192x640: seeds 1000-1009 (training), 1000-1029 (pose distillation)"
       --info "command=bash scripts/train_default.sh")
-tgvo export "$OUT/cpu-notape-distilled/average.ckpt" --out model/assets/default.ckpt "${INFO[@]}"
+tgvo export "$OUT/cpu-notape-distilled-more/average.ckpt" --out model/assets/default.ckpt "${INFO[@]}"
 tgvo export "$OUT/cpu-tape/average.ckpt" --out "$OUT/tape.ckpt" "${INFO[@]}"

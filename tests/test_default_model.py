@@ -26,7 +26,8 @@ def test_the_default_checkpoint_is_the_cpu_preset_with_its_config_and_recipe():
     assert payload["optimizer"] is None and payload["rng"] is None  # an inference copy
     config = load_checkpoint_config(DEFAULT_CHECKPOINT)
     # scripts/train_default.sh ships its no-TAPE run (at this training length it beats the TAPE run), trained
-    # for all its steps, then its F2FPE pose path distilled into the classical estimator's steps (README)
+    # for all its steps, then its F2FPE pose path distilled into the classical estimator's steps twice, the
+    # second time from the first one's averaged weights at half the learning rate (README)
     assert config.preset == "cpu" and not config.model.tape and payload["info"]["start_step"] == config.steps
     assert config.data.mirror_prob > 0 and config.loss.rigid_flow > 0
     distillation = payload["info"]["distillation"]
@@ -34,6 +35,9 @@ def test_the_default_checkpoint_is_the_cpu_preset_with_its_config_and_recipe():
     saved = json.loads((ASSETS / "default.json").read_text())
     assert saved["config"] == json.loads(config.to_json())
     assert saved["distillation"]["config"] == distillation
+    earlier = payload["info"]["earlier_distillations"]
+    assert [block["config"] for block in saved["earlier_distillations"]] == earlier
+    assert len(earlier) == 1 and distillation["lr"] == earlier[0]["lr"] / 2
     assert "scripts/train_default.sh" in saved["command"] and "tgvo distil" in saved["distillation"]["command"]
     assert "seeds 1000-1009 (training), 1000-1029 (pose distillation)" in payload["info"]["data"]
 
@@ -70,7 +74,7 @@ def test_stationary_hold_stops_the_drift_and_costs_moving_frames_at_most_the_ste
     assert held_result.info["rotation_only_frames"] == len(settling)
     moving_held, moving_free = moving_step_error(gt, held), moving_step_error(gt, free)
     # Where the car moves, the hold changes only the frames it holds, and those only while the car creeps.
-    # The image test calls the last 1.4 cm step before the stop stationary; the network's step (1.2 cm)
+    # The image test calls the last 1.4 cm step before the stop stationary; the network's step (1.1 cm)
     # overrules it (model.stationary.confirm_motion), and never a frame where the car stands still. The
     # first step as the car pulls away (4 mm) reads as rotation alone after standing still: the detector
     # calls it moving, so its step is kept.
