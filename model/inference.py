@@ -11,7 +11,8 @@ KITTI 07; when it judges that the camera only rotated (a stopping car pitching o
 step keeps the network's rotation and its translation is zeroed. A "stationary" verdict right after a
 "moving" one stands only where the network's own step is shorter than 5 mm
 (:func:`model.stationary.confirm_motion`): a slow last step before a stop barely moves the image, but the
-network sees it.
+network sees it. A lone "moving" verdict inside a stop is read with the next pair's verdict
+(:func:`model.stationary.settle_lone_moving`), so each pair is integrated once the next frame has been read.
 
 With ``refine`` (beyond the paper, off by default) each network step's length is refined by direct photometric
 alignment of the pair with DepthNet's depth of its second frame (:mod:`model.pose_refinement`, ``length``
@@ -46,7 +47,7 @@ from model.networks.depth_net import disparity_to_depth
 from model.networks.framework import VOFramework
 from model.pose_refinement import RefinementConfig, refine_relative_poses, rgb_to_gray
 from model.sequence import StereoSequence
-from model.stationary import CameraMotion, StationaryDetector, confirm_motion, hold_step
+from model.stationary import CameraMotion, StationaryDetector, confirm_motion, hold_step, settle_lone_moving
 from model.training.config import TrainConfig
 from model.training.data import resize_rgb
 from model.training.trainer import resolve_device
@@ -81,14 +82,13 @@ def load_cached(checkpoint_path: str | Path, device: torch.device,
 
 class _Pair(NamedTuple):
     """A queued frame pair: left images ``(3,h,w)`` in [0,1] at the network size, the stop detector's verdict
-    (whether it saw byte-identical images, and its verdict on the pair before, ``None`` for the first pair),
-    and, for mirror averaging only, the horizontally flipped right images."""
+    (and whether it saw byte-identical images), and, for mirror averaging only, the horizontally flipped right
+    images."""
 
     img_t: torch.Tensor
     img_t1: torch.Tensor
     motion: CameraMotion
     identical: bool
-    previous_motion: CameraMotion | None
     mirrored_t: torch.Tensor | None = None
     mirrored_t1: torch.Tensor | None = None
 
@@ -158,15 +158,39 @@ class LearnedEstimator:
         frames: list[dict[str, Any]] = []
         steps: list[np.ndarray] = []
         pending: list[_Pair] = []
+        predicted: list[tuple[_Pair, np.ndarray, np.ndarray, float]] = []  # (pair, vector, T_net, s/pair), undecided
+        verdicts: list[CameraMotion] = []  # the detector's verdict on every pair queued so far
+        settled: list[CameraMotion] = []  # those verdicts read with their neighbours, for decided pairs
+        integrated: list[CameraMotion] = []  # the verdicts integrated, for decided pairs
         depth_queue: list[tuple[int, torch.Tensor]] = []
         prev: torch.Tensor | None = None
-        prev_pair_motion: CameraMotion | None = None  # the detector's verdict on the last queued pair
         prev_mirrored: torch.Tensor | None = None
         started = time.perf_counter()
         network_s = 0.0
         refined = 0
 
-        def flush() -> None:
+        def decide(final: bool) -> None:
+            """Integrate the predicted pairs whose next verdict is known (all of them when ``final``)."""
+            while predicted and (final or len(steps) + 1 < len(verdicts)):
+                pair, vector, T_net, seconds = predicted.pop(0)
+                k = len(steps)
+                lone = settle_lone_moving(pair.motion, integrated[-2:], verdicts[k + 1] if k + 1 < len(verdicts) else None)
+                settled.append(lone)
+                motion = confirm_motion(lone, T_net, settled[k - 1] if k else None, identical=pair.identical)
+                integrated.append(motion)
+                T = hold_step(T_net, motion)
+                steps.append(T)
+                frame = frames[len(steps)]
+                frame.update(stationary=motion is CameraMotion.STATIONARY, motion=motion.value,
+                             time_ms=1000.0 * seconds, translation_m=float(np.linalg.norm(T[:3, 3])),
+                             rotation_deg=float(np.degrees(rotation_angle(T[:3, :3]))),
+                             raw_pose=[float(v) for v in vector])
+                if motion is not pair.motion:
+                    frame["image_motion"] = pair.motion.value
+                    if lone is not pair.motion:
+                        frame["lone_moving"] = True
+
+        def flush(final: bool = False) -> None:
             nonlocal network_s, refined
             if pending:
                 t0 = time.perf_counter()
@@ -176,18 +200,10 @@ class LearnedEstimator:
                 if self.refine:
                     steps_T, accepted = self._refine(net, pending, steps_T, K, calib)
                     refined += int(accepted.sum())
-                for pair, vector, T_net in zip(pending, poses, steps_T):
-                    motion = confirm_motion(pair.motion, T_net, pair.previous_motion, identical=pair.identical)
-                    T = hold_step(T_net, motion)
-                    steps.append(T)
-                    frame = frames[len(steps)]
-                    frame.update(stationary=motion is CameraMotion.STATIONARY, motion=motion.value, time_ms=1000.0 * dt / len(pending),
-                                 translation_m=float(np.linalg.norm(T[:3, 3])),
-                                 rotation_deg=float(np.degrees(rotation_angle(T[:3, :3]))),
-                                 raw_pose=[float(v) for v in vector])
-                    if motion is not pair.motion:
-                        frame["image_motion"] = pair.motion.value
+                predicted.extend((pair, vector, T_net, dt / len(pending))
+                                 for pair, vector, T_net in zip(pending, poses, steps_T))
                 pending.clear()
+            decide(final)
             if depth_queue:
                 self._depths(net, depth_queue, calib, frames, indices)
                 depth_queue.clear()
@@ -205,14 +221,14 @@ class LearnedEstimator:
             if prev is not None:
                 identical = detector is not None and detector.last_evidence is not None \
                     and detector.last_evidence.identical
-                pending.append(_Pair(prev, img, motion, identical, prev_pair_motion, prev_mirrored, mirrored))
-                prev_pair_motion = motion
+                pending.append(_Pair(prev, img, motion, identical, prev_mirrored, mirrored))
+                verdicts.append(motion)
             if self.with_depth:
                 depth_queue.append((len(indices) - 1, img))
             prev, prev_mirrored = img, mirrored
             if len(pending) >= self.batch_size or len(depth_queue) >= self.batch_size:
                 flush()
-        flush()
+        flush(final=True)
         if not indices:
             raise InputError(f"sequence {sequence.name!r} has no frames", code="empty_sequence")
         relative = np.stack(steps) if steps else np.empty((0, 4, 4))
@@ -228,6 +244,7 @@ class LearnedEstimator:
             "stationary_frames": int(sum(f["stationary"] for f in frames)),
             "rotation_only_frames": int(sum(f.get("motion") == CameraMotion.ROTATING.value for f in frames)),
             "overruled_frames": int(sum("image_motion" in f for f in frames)),
+            "lone_moving_frames": int(sum(f.get("lone_moving", False) for f in frames)),
             "network_pairs_per_s": len(steps) / network_s if network_s > 0 else None,
             "elapsed_s": elapsed,
         }

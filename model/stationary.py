@@ -56,8 +56,24 @@ default network says 0.6-29 cm on frames where the car stands still, the verdict
 stationary inside the stops, and one stop drifted 21.9 cm with the check against 11.6 cm without it (the
 README's stops section has all three).
 :class:`model.inference.LearnedEstimator` asks :func:`confirm_motion`; TAPE's estimator, whose steps are far
-less accurate, keeps the image verdict alone. The step cannot overrule ``ROTATING``: a network reads a settling
+less accurate, keeps the image verdicts alone (read with their neighbours, below). The step cannot overrule ``ROTATING``: a network reads a settling
 body's pitch as up to a few centimetres of translation, which is why that verdict exists.
+
+**A lone "moving".** A car that moves keeps moving for more than a frame, so :func:`settle_lone_moving`
+reads a ``MOVING`` verdict between two that are not with its neighbours (an estimator can look one frame
+ahead). After two ``STATIONARY`` verdicts and before a third it is held as ``STATIONARY``: under moving cloud shadows
+(the malaga-like preset's lighting) the tracked corners creep against the still reference over a long stop
+until their median crosses the threshold, with a parallax as large as the displacement (0.14-0.19 px), and
+the next frame, measured against that one, reads still again. After a ``ROTATING`` verdict, and before one
+that is not ``MOVING``, it is held as ``ROTATING``: it is a settling body whose parallax crossed
+``max_median_parallax_px`` for one frame. Measured with the detector alone on kitti-like drives 1000-1031
+and the bench's kitti-like (1, 3, 4) and malaga-like (1, 2) drives: all 5 lone verdicts between two
+stationary ones (malaga-like only) and all 18 after a rotating one came while the car stood still (true
+steps under 0.05 mm); the 24 after a stationary one and before a rotating one all moved, 0.2 mm to
+2.4 cm (mostly the car pulling away), so those stand. The two verdicts before count as the estimator finally
+judged them: on a malaga-like drive rendered at 192x256 a car still slowing down reads stationary (6.4 cm),
+moving (3.9 cm), stationary; the network's step overrules the first, so the second is not lone. The next pair's ``STATIONARY`` verdict then follows a verdict that is no
+longer ``MOVING``, and :func:`confirm_motion` leaves it alone.
 
 **Pulling away.** A car that has stood still pitches again when it pulls away, and its first steps are too
 short to show parallax, so the detector reads ``ROTATING`` after at least two ``STATIONARY`` verdicts as
@@ -73,6 +89,7 @@ when the caller already tracks features (the classical VO does).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from enum import Enum
 
@@ -308,6 +325,25 @@ def confirm_motion(motion: CameraMotion, T_t_t1: np.ndarray, previous: CameraMot
     if motion is CameraMotion.STATIONARY and not identical and previous in (CameraMotion.MOVING, None) \
             and np.linalg.norm(T_t_t1[:3, 3]) >= config.max_stationary_step_m:
         return CameraMotion.MOVING
+    return motion
+
+
+def settle_lone_moving(motion: CameraMotion, before: Sequence[CameraMotion],
+                       following: CameraMotion | None) -> CameraMotion:
+    """A lone ``MOVING`` verdict read with its neighbours: ``before``, the estimator's final verdicts on the
+    pairs before it (oldest first; only the last two count), and ``following``, the detector's verdict on the
+    pair after it (``None`` where there is none). After two ``STATIONARY`` verdicts and before another, it
+    becomes ``STATIONARY``; after a ``ROTATING`` one, and before one that is not ``MOVING``, it becomes
+    ``ROTATING``. Every other verdict stands, among them a ``MOVING`` one after ``STATIONARY`` and before
+    ``ROTATING`` (the car pulling away) and one after a single ``STATIONARY`` (a car still slowing down, whose
+    last steps the image test may call stationary; see the module docstring)."""
+    if motion is not CameraMotion.MOVING or following in (CameraMotion.MOVING, None) or not before:
+        return motion
+    if following is CameraMotion.STATIONARY and len(before) >= 2 \
+            and before[-1] is CameraMotion.STATIONARY and before[-2] is CameraMotion.STATIONARY:
+        return CameraMotion.STATIONARY
+    if before[-1] is CameraMotion.ROTATING:
+        return CameraMotion.ROTATING
     return motion
 
 

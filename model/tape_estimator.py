@@ -28,7 +28,7 @@ from model.inference import load_cached
 from model.networks.framework import flow_scale_px
 from model.networks.tape import make_df_groups
 from model.sequence import StereoSequence
-from model.stationary import CameraMotion, StationaryDetector, hold_step
+from model.stationary import CameraMotion, StationaryDetector, hold_step, settle_lone_moving
 from model.training.data import resize_rgb
 from model.training.trainer import resolve_device
 from model.trajectory import Trajectory
@@ -92,8 +92,12 @@ class TapeEstimator:
             vectors.extend(self._window_poses(net, list(recent), K)[-remaining:])
         frames: list[dict[str, Any]] = [{"index": indices[0], "stationary": False}]
         steps = []
+        pair_motions = motions[1:]  # the detector's verdict on each pair
+        held: list[CameraMotion] = []  # the verdicts integrated so far
         for k, vector in enumerate(vectors):
-            motion = motions[k + 1]
+            motion = settle_lone_moving(pair_motions[k], held[-2:],
+                                        pair_motions[k + 1] if k + 1 < len(pair_motions) else None)
+            held.append(motion)
             T = hold_step(pose_vector_to_matrix(vector), motion)
             steps.append(T)
             frames.append({"index": indices[k + 1], "stationary": motion is CameraMotion.STATIONARY,

@@ -177,7 +177,8 @@ def run_accuracy_bench(checkpoint: Path, variants: Sequence[Path], sequences: Se
                               "r_err_deg_per_100m": report.r_err_deg_per_100m,
                               "held_frames": int(sum(f.get("stationary", False) for f in result.frames)),
                               "rotation_only_frames": int(sum(f.get("motion") == "rotating" for f in result.frames)),
-                              "overruled_frames": result.info["overruled_frames"]}
+                              "overruled_frames": result.info["overruled_frames"],
+                              "lone_moving_frames": result.info["lone_moving_frames"]}
             stationary.append(entry)
 
     summary = summarise(rows)

@@ -93,3 +93,27 @@ def test_stationary_hold_stops_the_drift_and_costs_moving_frames_at_most_the_ste
     assert len(held_moving) <= 1 and max(held_moving, default=0.0) < 0.01, held_moving
     assert moving_held["mean_m"] <= moving_free["mean_m"] + sum(held_moving) / moving_held["pairs"] + 1e-6, (
         moving_held, moving_free)
+
+
+def test_cloud_shadows_over_a_stop_do_not_move_the_held_pose():
+    """On the malaga-like preset cloud shadows drift over the scene while the car waits: the tracked corners
+    creep against the still reference until one frame reads as moving, and the next reads still again. That
+    lone verdict is held (model.stationary.settle_lone_moving); the default network, which never saw this rig,
+    reads those still pairs as centimetres of motion."""
+    drive = make_sequence("malaga-like", 90, seed=21, size=(192, 256), stops="1:7")
+    gt = drive.ground_truth
+    ((first, last),) = ground_truth_stops(gt.T_world_cam)
+    held = LearnedEstimator(DEFAULT_CHECKPOINT, device="cpu").estimate(drive)
+    free = LearnedEstimator(DEFAULT_CHECKPOINT, device="cpu", hold_stationary=False).estimate(drive)
+    true_steps = np.r_[0.0, np.linalg.norm(gt.relative_motions()[:, :3, 3], axis=1)]
+    lone = [i for i, f in enumerate(held.frames) if f.get("lone_moving")]
+    assert len(lone) >= 3 and held.info["lone_moving_frames"] == len(lone)
+    assert all(first < i <= last and true_steps[i] < 1e-4 for i in lone), (lone, true_steps[lone])
+    assert all(held.frames[i]["image_motion"] == "moving" and held.frames[i]["stationary"]
+               and held.frames[i]["translation_m"] == 0.0 for i in lone)
+    saved = sum(np.linalg.norm(free.frames[i]["raw_pose"][3:]) for i in lone)
+    assert saved > 0.05, saved  # what integrating those frames would have cost
+    # once the body has settled, nothing moves the held pose until the car drives off
+    positions = held.trajectory.T_world_cam[:, :3, 3]
+    settled = first + 10
+    assert np.linalg.norm(positions[last] - positions[settled]) < 1e-3

@@ -8,7 +8,7 @@ import pytest
 from model.geometry import euler_to_matrix, make_transform
 from model.stationary import (CameraMotion, MotionEvidence, StationaryConfig, StationaryDetector,
                               confirm_motion, evidence_from_displacements, hold_step, is_stationary, median_parallax_px,
-                              motion_evidence, scale_intrinsics)
+                              motion_evidence, scale_intrinsics, settle_lone_moving)
 from tests.stereo_scene import StreetRenderer, kitti_like_calibration
 
 
@@ -235,3 +235,24 @@ def test_pitching_after_standing_still_is_pulling_away(renderer):
     det.update_motion(_view(renderer, seed=1))
     assert det.update_motion(_view(renderer, seed=2)) is CameraMotion.STATIONARY
     assert det.update_motion(pulling_away) is CameraMotion.ROTATING
+
+
+def test_a_lone_moving_verdict_is_read_with_its_neighbours():
+    moving, stationary, rotating = CameraMotion.MOVING, CameraMotion.STATIONARY, CameraMotion.ROTATING
+    # inside a stop (cloud shadows creeping over the scene): held
+    assert settle_lone_moving(moving, [stationary, stationary], stationary) is stationary
+    assert settle_lone_moving(moving, [moving, stationary, stationary], stationary) is stationary
+    # a settling body whose parallax crossed the threshold for one frame: its rotation is kept
+    assert settle_lone_moving(moving, [stationary, rotating], rotating) is rotating
+    assert settle_lone_moving(moving, [rotating], stationary) is rotating
+    # the car pulling away, a car still slowing down (one stationary verdict), and real motion stand
+    assert settle_lone_moving(moving, [stationary, stationary], rotating) is moving
+    assert settle_lone_moving(moving, [moving, stationary], stationary) is moving
+    assert settle_lone_moving(moving, [stationary, stationary], moving) is moving
+    assert settle_lone_moving(moving, [rotating], moving) is moving
+    # no neighbour to read: the first pair, the last pair
+    assert settle_lone_moving(moving, [], stationary) is moving
+    assert settle_lone_moving(moving, [stationary, stationary], None) is moving
+    # only MOVING verdicts are read
+    for verdict in (stationary, rotating):
+        assert settle_lone_moving(verdict, [rotating, rotating], moving) is verdict
