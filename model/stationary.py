@@ -51,10 +51,12 @@ frames judged stationary while the car stood still, the network's step was at mo
 
 Only the frame after motion is checked: the creep is held back against the still reference, so it shows
 only there. Inside a stop the image verdict stands, so a network that is off on an unfamiliar rig cannot
-undo the whole stop, but it can still cost one: on the malaga-like bench drives, before fine-tuning, the
-default network says 0.6-29 cm on frames where the car stands still, the verdicts flip between moving and
-stationary inside the stops, and one stop drifted 21.9 cm with the check against 11.6 cm without it (the
-README's stops section has all three).
+undo the whole stop. On the malaga-like bench drives, before fine-tuning, the default network says up to
+28 cm on frames where the car stands still, and cloud shadows make a "moving" verdict inside a stop now and
+then; the frame after it would then be checked against such a step. Reading those lone verdicts with their
+neighbours (below) prevents that: with both rules the stops there drift 5.8, 0.1 and 4.1 cm, almost all of
+it the network's step on the frame where the car starts off (50, 13 and 32 cm without the hold; the
+README's stops section).
 :class:`model.inference.LearnedEstimator` asks :func:`confirm_motion`; TAPE's estimator, whose steps are far
 less accurate, keeps the image verdicts alone (read with their neighbours, below). The step cannot overrule ``ROTATING``: a network reads a settling
 body's pitch as up to a few centimetres of translation, which is why that verdict exists.
