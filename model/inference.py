@@ -174,7 +174,8 @@ class LearnedEstimator:
             while predicted and (final or len(steps) + 1 < len(verdicts)):
                 pair, vector, T_net, seconds = predicted.pop(0)
                 k = len(steps)
-                lone = settle_lone_moving(pair.motion, integrated[-2:], verdicts[k + 1] if k + 1 < len(verdicts) else None)
+                following = verdicts[k + 1] if k + 1 < len(verdicts) else None
+                lone = settle_lone_moving(pair.motion, integrated[-2:], following)
                 settled.append(lone)
                 motion = confirm_motion(lone, T_net, settled[k - 1] if k else None, identical=pair.identical)
                 integrated.append(motion)

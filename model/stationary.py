@@ -58,24 +58,25 @@ neighbours (below) prevents that: with both rules the stops there drift 5.8, 0.1
 it the network's step on the frame where the car starts off (50, 13 and 32 cm without the hold; the
 README's stops section).
 :class:`model.inference.LearnedEstimator` asks :func:`confirm_motion`; TAPE's estimator, whose steps are far
-less accurate, keeps the image verdicts alone (read with their neighbours, below). The step cannot overrule ``ROTATING``: a network reads a settling
-body's pitch as up to a few centimetres of translation, which is why that verdict exists.
+less accurate, keeps the image verdicts alone (read with their neighbours, below). The step cannot overrule
+``ROTATING``: a network reads a settling body's pitch as up to a few centimetres of translation, which is why
+that verdict exists.
 
-**A lone "moving".** A car that moves keeps moving for more than a frame, so :func:`settle_lone_moving`
-reads a ``MOVING`` verdict between two that are not with its neighbours (an estimator can look one frame
-ahead). After two ``STATIONARY`` verdicts and before a third it is held as ``STATIONARY``: under moving cloud shadows
+**A lone "moving".** A car that moves keeps moving for more than a frame, so :func:`settle_lone_moving` reads
+a ``MOVING`` verdict between two that are not with its neighbours (an estimator can look one frame ahead).
+After two ``STATIONARY`` verdicts and before a third it is held as ``STATIONARY``: under moving cloud shadows
 (the malaga-like preset's lighting) the tracked corners creep against the still reference over a long stop
-until their median crosses the threshold, with a parallax as large as the displacement (0.14-0.19 px), and
-the next frame, measured against that one, reads still again. After a ``ROTATING`` verdict, and before one
-that is not ``MOVING``, it is held as ``ROTATING``: it is a settling body whose parallax crossed
-``max_median_parallax_px`` for one frame. Measured with the detector alone on kitti-like drives 1000-1031
-and the bench's kitti-like (1, 3, 4) and malaga-like (1, 2) drives: all 5 lone verdicts between two
-stationary ones (malaga-like only) and all 18 after a rotating one came while the car stood still (true
-steps under 0.05 mm); the 24 after a stationary one and before a rotating one all moved, 0.2 mm to
-2.4 cm (mostly the car pulling away), so those stand. The two verdicts before count as the estimator finally
-judged them: on a malaga-like drive rendered at 192x256 a car still slowing down reads stationary (6.4 cm),
-moving (3.9 cm), stationary; the network's step overrules the first, so the second is not lone. The next pair's ``STATIONARY`` verdict then follows a verdict that is no
-longer ``MOVING``, and :func:`confirm_motion` leaves it alone.
+until their median crosses the threshold, with a parallax as large as the displacement (0.14-0.19 px), and the
+next frame, measured against that one, reads still again. After a ``ROTATING`` verdict, and before one that is
+not ``MOVING``, it is held as ``ROTATING``: it is a settling body whose parallax crossed
+``max_median_parallax_px`` for one frame. Either way the next pair's ``STATIONARY`` verdict then follows one
+that is no longer ``MOVING``, and :func:`confirm_motion` leaves it alone. Measured with the detector alone on
+kitti-like drives 1000-1031 and the bench's kitti-like (1, 3, 4) and malaga-like (1, 2) drives: all 5 lone
+verdicts between two stationary ones (malaga-like only) and all 18 after a rotating one came while the car
+stood still (true steps under 0.05 mm); the 24 after a stationary one and before a rotating one all moved, 0.2
+mm to 2.4 cm (mostly the car pulling away), so those stand. The two verdicts before count as the estimator
+finally judged them: on a malaga-like drive rendered at 192x256 a car still slowing down reads stationary (6.4
+cm), moving (3.9 cm), stationary; the network's step overrules the first, so the second is not lone.
 
 **Pulling away.** A car that has stood still pitches again when it pulls away, and its first steps are too
 short to show parallax, so the detector reads ``ROTATING`` after at least two ``STATIONARY`` verdicts as
