@@ -105,6 +105,8 @@ class TapeEstimator:
                            "translation_m": float(np.linalg.norm(T[:3, 3])),
                            "rotation_deg": float(np.degrees(rotation_angle(T[:3, :3]))),
                            "raw_pose": [float(v) for v in vector]})
+            if motion is not pair_motions[k]:
+                frames[-1].update(image_motion=pair_motions[k].value, lone_moving=True)
         relative = np.stack(steps) if steps else np.empty((0, 4, 4))
         trajectory = Trajectory.from_relative(relative, np.asarray(stamps), np.asarray(indices))
         if progress is not None:
@@ -113,6 +115,7 @@ class TapeEstimator:
                 "preset": config.preset, "window": window, "pairs": len(steps),
                 "hold_stationary": self.hold_stationary,
                 "stationary_frames": int(sum(f["stationary"] for f in frames)),
+                "lone_moving_frames": int(sum(f.get("lone_moving", False) for f in frames)),
                 "elapsed_s": time.perf_counter() - started}
         return EstimateResult(trajectory=trajectory, frames=frames, info=info)
 

@@ -11,6 +11,8 @@ from model.errors import InputError
 from model.networks.framework import VOFramework, flow_scale_px
 from model.networks.tape import make_df_groups
 from model.sequence import StereoSequence
+from model.stop_metrics import ground_truth_stops
+from model.synthetic import make_sequence
 from model.tape_estimator import TapeEstimator
 from model.training.config import DataConfig, TrainConfig
 from model.training.data import resize_rgb
@@ -96,3 +98,20 @@ def test_stationary_frames_are_held(checkpoint):
     result = TapeEstimator(path, device="cpu").estimate(seq)
     assert all(f["stationary"] for f in result.frames[1:])
     np.testing.assert_allclose(result.trajectory.T_world_cam[-1], np.eye(4))
+
+
+def test_a_lone_moving_verdict_inside_a_stop_is_held(checkpoint):
+    """Cloud shadows over a waiting car (the malaga-like preset) make a lone "moving" verdict now and then;
+    TAPE's estimator reads it with its neighbours, as the F2FPE one does (model.stationary.settle_lone_moving)."""
+    path, _ = checkpoint
+    drive = make_sequence("malaga-like", 90, seed=21, size=(192, 256), stops="1:7")
+    ((first, last),) = ground_truth_stops(drive.ground_truth.T_world_cam)
+    result = TapeEstimator(path, device="cpu").estimate(drive)
+    lone = [i for i, f in enumerate(result.frames) if f.get("lone_moving")]
+    assert len(lone) >= 3 and result.info["lone_moving_frames"] == len(lone)
+    assert all(first < i <= last for i in lone)
+    assert all(result.frames[i]["image_motion"] == "moving" and result.frames[i]["stationary"]
+               and result.frames[i]["translation_m"] == 0.0 for i in lone)
+    # the untrained TAPE reads every pair as 0.4 m forward: only the held frames keep the pose
+    positions = result.trajectory.T_world_cam[:, :3, 3]
+    assert np.linalg.norm(positions[last] - positions[first + 10]) < 1e-3
