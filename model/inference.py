@@ -160,8 +160,8 @@ class LearnedEstimator:
         pending: list[_Pair] = []
         predicted: list[tuple[_Pair, np.ndarray, np.ndarray, float]] = []  # (pair, vector, T_net, s/pair), undecided
         verdicts: list[CameraMotion] = []  # the detector's verdict on every pair queued so far
-        settled: list[CameraMotion] = []  # those verdicts read with their neighbours, for decided pairs
         integrated: list[CameraMotion] = []  # the verdicts integrated, for decided pairs
+        previous_settled: CameraMotion | None = None  # the last decided pair's verdict read with its neighbours
         depth_queue: list[tuple[int, torch.Tensor]] = []
         prev: torch.Tensor | None = None
         prev_mirrored: torch.Tensor | None = None
@@ -171,13 +171,14 @@ class LearnedEstimator:
 
         def decide(final: bool) -> None:
             """Integrate the predicted pairs whose next verdict is known (all of them when ``final``)."""
+            nonlocal previous_settled
             while predicted and (final or len(steps) + 1 < len(verdicts)):
                 pair, vector, T_net, seconds = predicted.pop(0)
                 k = len(steps)
                 following = verdicts[k + 1] if k + 1 < len(verdicts) else None
                 lone = settle_lone_moving(pair.motion, integrated[-2:], following)
-                settled.append(lone)
-                motion = confirm_motion(lone, T_net, settled[k - 1] if k else None, identical=pair.identical)
+                motion = confirm_motion(lone, T_net, previous_settled, identical=pair.identical)
+                previous_settled = lone
                 integrated.append(motion)
                 T = hold_step(T_net, motion)
                 steps.append(T)

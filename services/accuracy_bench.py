@@ -175,8 +175,8 @@ def run_accuracy_bench(checkpoint: Path, variants: Sequence[Path], sequences: Se
                 entry[key] = {"stop_drift_m": drifts, "stop_drift_max_m": max(drifts) if drifts else None,
                               "moving": moving_step_error(gt, result.trajectory), "t_err_pct": report.t_err_pct,
                               "r_err_deg_per_100m": report.r_err_deg_per_100m,
-                              "held_frames": int(sum(f.get("stationary", False) for f in result.frames)),
-                              "rotation_only_frames": int(sum(f.get("motion") == "rotating" for f in result.frames)),
+                              "held_frames": result.info["stationary_frames"],
+                              "rotation_only_frames": result.info["rotation_only_frames"],
                               "overruled_frames": result.info["overruled_frames"],
                               "lone_moving_frames": result.info["lone_moving_frames"]}
             stationary.append(entry)
