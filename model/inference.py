@@ -11,8 +11,9 @@ KITTI 07; when it judges that the camera only rotated (a stopping car pitching o
 step keeps the network's rotation and its translation is zeroed. A "stationary" verdict right after a
 "moving" one stands only where the network's own step is shorter than 5 mm
 (:func:`model.stationary.confirm_motion`): a slow last step before a stop barely moves the image, but the
-network sees it. A lone "moving" verdict inside a stop is read with the next pair's verdict
-(:func:`model.stationary.settle_lone_moving`), so each pair is integrated once the next frame has been read.
+network sees it. Each verdict is read with its neighbours (:func:`model.stationary.settle_with_neighbours`): a
+lone "moving" inside a stop is held, and a "rotating" between moving ones, a slow step, is integrated as
+moving. So each pair is integrated once the next two frames have been read.
 
 With ``refine`` (beyond the paper, off by default) each network step's length is refined by direct photometric
 alignment of the pair with DepthNet's depth of its second frame (:mod:`model.pose_refinement`, ``length``
@@ -47,7 +48,8 @@ from model.networks.depth_net import disparity_to_depth
 from model.networks.framework import VOFramework
 from model.pose_refinement import RefinementConfig, refine_relative_poses, rgb_to_gray
 from model.sequence import StereoSequence
-from model.stationary import CameraMotion, StationaryDetector, confirm_motion, hold_step, settle_lone_moving
+from model.stationary import NEIGHBOUR_FLAGS, CameraMotion, StationaryDetector, confirm_motion, hold_step, \
+    settle_with_neighbours
 from model.training.config import TrainConfig
 from model.training.data import resize_rgb
 from model.training.trainer import resolve_device
@@ -172,13 +174,12 @@ class LearnedEstimator:
         def decide(final: bool) -> None:
             """Integrate the predicted pairs whose next verdict is known (all of them when ``final``)."""
             nonlocal previous_settled
-            while predicted and (final or len(steps) + 1 < len(verdicts)):
+            while predicted and (final or len(steps) + 2 < len(verdicts)):
                 pair, vector, T_net, seconds = predicted.pop(0)
                 k = len(steps)
-                following = verdicts[k + 1] if k + 1 < len(verdicts) else None
-                lone = settle_lone_moving(pair.motion, integrated[-2:], following)
-                motion = confirm_motion(lone, T_net, previous_settled, identical=pair.identical)
-                previous_settled = lone
+                settled = settle_with_neighbours(pair.motion, integrated[-2:], verdicts[k + 1:k + 3])
+                motion = confirm_motion(settled, T_net, previous_settled, identical=pair.identical)
+                previous_settled = settled
                 integrated.append(motion)
                 T = hold_step(T_net, motion)
                 steps.append(T)
@@ -189,8 +190,8 @@ class LearnedEstimator:
                              raw_pose=[float(v) for v in vector])
                 if motion is not pair.motion:
                     frame["image_motion"] = pair.motion.value
-                    if lone is not pair.motion:
-                        frame["lone_moving"] = True
+                    if settled is not pair.motion:
+                        frame[NEIGHBOUR_FLAGS[pair.motion]] = True
 
         def flush(final: bool = False) -> None:
             nonlocal network_s, refined
@@ -247,6 +248,7 @@ class LearnedEstimator:
             "rotation_only_frames": int(sum(f.get("motion") == CameraMotion.ROTATING.value for f in frames)),
             "overruled_frames": int(sum("image_motion" in f for f in frames)),
             "lone_moving_frames": int(sum(f.get("lone_moving", False) for f in frames)),
+            "slow_step_frames": int(sum(f.get("slow_step", False) for f in frames)),
             "network_pairs_per_s": len(steps) / network_s if network_s > 0 else None,
             "elapsed_s": elapsed,
         }

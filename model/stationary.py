@@ -116,6 +116,9 @@ class StationaryConfig:
         max_forward_backward_px: a track whose backward track misses its start by more is dropped, pixels.
         max_stationary_step_m: :func:`confirm_motion` overrules a ``STATIONARY`` verdict when the
             estimator's own step is at least this long, metres.
+        min_translation_share: a ``ROTATING`` verdict measured against a frame judged moving becomes
+            ``MOVING`` when its median parallax is at least this fraction of its median displacement (a slow
+            step into a stop; see :class:`StationaryDetector`).
     """
 
     working_width: int = 640
@@ -127,6 +130,7 @@ class StationaryConfig:
     min_corner_distance_px: float = 12.0
     max_forward_backward_px: float = 0.5
     max_stationary_step_m: float = 0.005
+    min_translation_share: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -351,6 +355,34 @@ def settle_lone_moving(motion: CameraMotion, before: Sequence[CameraMotion],
     return motion
 
 
+def settle_slow_step(motion: CameraMotion, previous: CameraMotion | None,
+                     following: Sequence[CameraMotion]) -> CameraMotion:
+    """A ``ROTATING`` verdict between moves read with its neighbours: ``previous``, the estimator's final verdict
+    on the pair before (``None`` for the first pair), and ``following``, the detector's verdicts on the pairs
+    after it (oldest first; only the first two count). After a ``MOVING`` verdict and before two more, it
+    becomes ``MOVING``: a slow step whose parallax stayed under the threshold, with the car driving on either
+    side (see the module docstring). Every other verdict stands."""
+    if motion is CameraMotion.ROTATING and previous is CameraMotion.MOVING and len(following) >= 2 \
+            and following[0] is CameraMotion.MOVING and following[1] is CameraMotion.MOVING:
+        return CameraMotion.MOVING
+    return motion
+
+
+def settle_with_neighbours(motion: CameraMotion, before: Sequence[CameraMotion],
+                           following: Sequence[CameraMotion]) -> CameraMotion:
+    """The detector's verdict on a pair read with its neighbours, as estimators integrate it: ``before``, their
+    final verdicts on the pairs before (oldest first), ``following``, the detector's verdicts on the pairs
+    after (oldest first; an empty sequence where there are none). Applies :func:`settle_lone_moving`, which
+    changes only ``MOVING`` verdicts, and :func:`settle_slow_step`, which changes only ``ROTATING`` ones."""
+    settled = settle_lone_moving(motion, before, following[0] if following else None)
+    return settle_slow_step(settled, before[-1] if before else None, following)
+
+
+NEIGHBOUR_FLAGS = {CameraMotion.MOVING: "lone_moving", CameraMotion.ROTATING: "slow_step"}
+"""The flag an estimator sets on a frame whose verdict :func:`settle_with_neighbours` changed, by the
+detector's verdict (it changes no other kind)."""
+
+
 def scale_intrinsics(K: np.ndarray, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> np.ndarray:
     """Intrinsics ``K (3,3)`` of an ``from_hw`` image for the same image resized to ``to_hw`` (``(h, w)``
     pixels), in the pixel-corner convention of ``cv2.resize``."""
@@ -436,6 +468,11 @@ class StationaryDetector:
                 evidence = replace(evidence, median_parallax_px=parallax)
         self.last_evidence = evidence
         motion = classify_motion(evidence, cfg)
+        if motion is CameraMotion.ROTATING and self._position is still and self._stationary_run < 2 \
+                and evidence.median_parallax_px >= cfg.min_translation_share * evidence.median_displacement_px:
+            # a slow step into a stop: both medians come from the same tracks, and too much of the image
+            # motion is left once the best rotation is removed for the camera centre to have stood still
+            motion = CameraMotion.MOVING
         if motion is not CameraMotion.STATIONARY:
             corners = detect_corners(cur, cfg)
             if len(corners) >= cfg.min_points:

@@ -28,7 +28,8 @@ from model.inference import load_cached
 from model.networks.framework import flow_scale_px
 from model.networks.tape import make_df_groups
 from model.sequence import StereoSequence
-from model.stationary import CameraMotion, StationaryDetector, hold_step, settle_lone_moving
+from model.stationary import NEIGHBOUR_FLAGS, CameraMotion, StationaryDetector, hold_step, \
+    settle_with_neighbours
 from model.training.data import resize_rgb
 from model.training.trainer import resolve_device
 from model.trajectory import Trajectory
@@ -95,8 +96,7 @@ class TapeEstimator:
         pair_motions = motions[1:]  # the detector's verdict on each pair
         held: list[CameraMotion] = []  # the verdicts integrated so far
         for k, vector in enumerate(vectors):
-            motion = settle_lone_moving(pair_motions[k], held[-2:],
-                                        pair_motions[k + 1] if k + 1 < len(pair_motions) else None)
+            motion = settle_with_neighbours(pair_motions[k], held[-2:], pair_motions[k + 1:k + 3])
             held.append(motion)
             T = hold_step(pose_vector_to_matrix(vector), motion)
             steps.append(T)
@@ -106,7 +106,7 @@ class TapeEstimator:
                            "rotation_deg": float(np.degrees(rotation_angle(T[:3, :3]))),
                            "raw_pose": [float(v) for v in vector]})
             if motion is not pair_motions[k]:
-                frames[-1].update(image_motion=pair_motions[k].value, lone_moving=True)
+                frames[-1].update({"image_motion": pair_motions[k].value, NEIGHBOUR_FLAGS[pair_motions[k]]: True})
         relative = np.stack(steps) if steps else np.empty((0, 4, 4))
         trajectory = Trajectory.from_relative(relative, np.asarray(stamps), np.asarray(indices))
         if progress is not None:
@@ -116,6 +116,7 @@ class TapeEstimator:
                 "hold_stationary": self.hold_stationary,
                 "stationary_frames": int(sum(f["stationary"] for f in frames)),
                 "lone_moving_frames": int(sum(f.get("lone_moving", False) for f in frames)),
+                "slow_step_frames": int(sum(f.get("slow_step", False) for f in frames)),
                 "elapsed_s": time.perf_counter() - started}
         return EstimateResult(trajectory=trajectory, frames=frames, info=info)
 

@@ -8,7 +8,8 @@ import pytest
 from model.geometry import euler_to_matrix, make_transform
 from model.stationary import (CameraMotion, MotionEvidence, StationaryConfig, StationaryDetector,
                               confirm_motion, evidence_from_displacements, hold_step, is_stationary, median_parallax_px,
-                              motion_evidence, scale_intrinsics, settle_lone_moving)
+                              motion_evidence, scale_intrinsics, settle_lone_moving, settle_slow_step,
+                              settle_with_neighbours)
 from tests.stereo_scene import StreetRenderer, kitti_like_calibration
 
 
@@ -256,3 +257,32 @@ def test_a_lone_moving_verdict_is_read_with_its_neighbours():
     # only MOVING verdicts are read
     for verdict in (stationary, rotating):
         assert settle_lone_moving(verdict, [rotating, rotating], moving) is verdict
+
+
+def test_a_rotating_verdict_between_moves_is_a_slow_step():
+    moving, stationary, rotating = CameraMotion.MOVING, CameraMotion.STATIONARY, CameraMotion.ROTATING
+    # the car driving on slowly on either side: its step is integrated
+    assert settle_slow_step(rotating, moving, [moving, moving]) is moving
+    assert settle_slow_step(rotating, moving, [moving, moving, stationary]) is moving
+    # settling before a stop, or a one-frame move among rotations (that move is lone): held
+    assert settle_slow_step(rotating, moving, [rotating, rotating]) is rotating
+    assert settle_slow_step(rotating, moving, [moving, rotating]) is rotating
+    assert settle_slow_step(rotating, moving, [moving, stationary]) is rotating
+    # pulling away after a rotation, not after a move; too few neighbours to read
+    assert settle_slow_step(rotating, rotating, [moving, moving]) is rotating
+    assert settle_slow_step(rotating, None, [moving, moving]) is rotating
+    assert settle_slow_step(rotating, moving, [moving]) is rotating
+    # only ROTATING verdicts are read
+    for verdict in (moving, stationary):
+        assert settle_slow_step(verdict, moving, [moving, moving]) is verdict
+
+
+def test_neighbours_apply_both_rules_and_never_chain_them():
+    moving, stationary, rotating = CameraMotion.MOVING, CameraMotion.STATIONARY, CameraMotion.ROTATING
+    assert settle_with_neighbours(moving, [stationary, stationary], [stationary, moving]) is stationary
+    assert settle_with_neighbours(rotating, [stationary, moving], [moving, moving]) is moving
+    # a lone move after a rotation becomes a rotation, which the slow-step rule (after a move only) keeps
+    assert settle_with_neighbours(moving, [moving, rotating], [stationary, moving]) is rotating
+    # no pair after: the verdict stands
+    for verdict in CameraMotion:
+        assert settle_with_neighbours(verdict, [moving, moving], []) is verdict
