@@ -24,7 +24,8 @@ Thresholds (all in pixels of the working resolution, 640 px wide by default, i.e
   kitti-like stop (seed 1, 620 px wide, two renderings): the settling, pitching camera gives 0.04-0.10 px;
   steps of 0.45-1.1 cm give 0.10-0.16 px, 2 cm 0.14-0.20 px, 5 cm 0.19-0.29 px. Steps of about a centimetre
   may therefore be held, which costs at most that centimetre; a camera creeping forward more slowly builds
-  parallax against the position reference until it crosses the threshold.
+  parallax against the position reference until it crosses the threshold. Right after a frame judged moving
+  such a step usually reads as moving all the same (``min_translation_share``, below).
 * ``min_points = 25``: with fewer tracked corners there is no evidence either way and the detector reports
   "not stationary" (the caller then treats the frame as it would any other: e.g. as a degenerate frame).
 
@@ -63,7 +64,7 @@ less accurate, keeps the image verdicts alone (read with their neighbours, below
 that verdict exists.
 
 **A lone "moving".** A car that moves keeps moving for more than a frame, so :func:`settle_lone_moving` reads
-a ``MOVING`` verdict between two that are not with its neighbours (an estimator can look one frame ahead).
+a ``MOVING`` verdict between two that are not with its neighbours (an estimator can look two frames ahead).
 After two ``STATIONARY`` verdicts and before a third it is held as ``STATIONARY``: under moving cloud shadows
 (the malaga-like preset's lighting) the tracked corners creep against the still reference over a long stop
 until their median crosses the threshold, with a parallax as large as the displacement (0.14-0.19 px), and the
@@ -83,6 +84,33 @@ short to show parallax, so the detector reads ``ROTATING`` after at least two ``
 ``MOVING``. On kitti-like drives 1000-1031 13 of the 14 frames judged rotating right after a stationary one
 were the car driving off by 1.6-5.5 mm (the network's step lengths within 3 mm of those); the one where it
 stood still came after a single stationary frame, a creeping step.
+
+**A slow step into a stop.** The last step before a stop may be 0.5-1.5 cm long, too short to show
+``max_median_parallax_px`` of parallax, while the body still pitches slowly; once the wheels stand still the
+body swings back by a larger angle in one frame (0.14 degrees per frame on the rendered drives). Both read as
+rotation by their parallax, and the network cannot tell them apart (on kitti-like drives it says 1-11 mm on
+such still frames).
+What does tell them apart is how much of the image motion a rotation explains: measured against a frame
+judged moving (the still and position references are then the same frame, so both medians come from the
+same tracks), a ``ROTATING`` verdict becomes ``MOVING`` when its median parallax is at least
+``min_translation_share = 0.2`` of its median displacement. Measured with the detector alone on kitti-like
+drives 1000-1031 and the bench's kitti-like (1, 3, 4) and malaga-like (1, 2) drives, before this rule: of the
+42 such verdicts, the 31 where the car stood still (true step under 1 mm) had shares of 0.03-0.12; 9 of the
+11 where it moved had 0.27-0.73 (4.5 mm to 6.2 cm) and are now integrated, and two 2.5 mm steps had 0.12 and
+are still held. A pure rotation leaves only tracking noise (about 0.03 px here, with 2 grey levels of sensor
+noise), so its share stays under 0.2 wherever its displacement is above ``max_median_displacement_px``: on the
+test renderer a pitch of 0.025 degrees, the least that is not stationary, gives 0.19. Every stop in the
+rendered world brakes at the same rate, so the gap between the two groups was measured on one kind of stop;
+a noisier camera raises the noise share, and a gentle stop's settling frame could then read as moving and
+integrate the network's step on it.
+
+**A slow step between moves.** A ``ROTATING`` verdict after a pair finally judged ``MOVING`` and before two
+more ``MOVING`` ones is a step whose parallax stayed under the threshold while the car drove on either side
+(:func:`settle_slow_step`): mostly the second step as a car pulls away, its parallax measured against the
+position reference left where the car stood. With the packaged default on the drives above, all 4 such
+frames moved (4.0-9.5 mm). Where the next ``MOVING`` verdict is itself lone, :func:`settle_lone_moving` holds
+it and the ``ROTATING`` one stands: 6 frames, 5 of them still and one a 2.5 mm step on the malaga-like rig.
+:func:`settle_with_neighbours` applies both rules, as the estimators do.
 
 Use :class:`StationaryDetector` for a stream (``update(left) -> bool``, or ``update_motion(left) ->
 CameraMotion`` with intrinsics), :func:`motion_evidence` with
@@ -408,6 +436,9 @@ class StationaryDetector:
     Both move to the current frame when it is judged moving (and has enough corners of its own); the still
     reference alone moves when it is judged rotating. A frame that would be judged rotating after two or more
     judged stationary is judged moving (the car is pulling away), but moves the references as a rotating one.
+    One that would be judged rotating against a single reference frame (both references the same, fewer than
+    two stationary frames since) is judged moving when its parallax is at least
+    ``config.min_translation_share`` of its displacement (a slow step into a stop).
     Frames without texture (black or uniform images) change neither, and never count as stationary.
 
     Args:

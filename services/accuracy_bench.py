@@ -178,7 +178,8 @@ def run_accuracy_bench(checkpoint: Path, variants: Sequence[Path], sequences: Se
                               "held_frames": result.info["stationary_frames"],
                               "rotation_only_frames": result.info["rotation_only_frames"],
                               "overruled_frames": result.info["overruled_frames"],
-                              "lone_moving_frames": result.info["lone_moving_frames"]}
+                              "lone_moving_frames": result.info["lone_moving_frames"],
+                              "slow_step_frames": result.info["slow_step_frames"]}
             stationary.append(entry)
 
     summary = summarise(rows)

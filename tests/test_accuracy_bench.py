@@ -62,6 +62,7 @@ def test_bench_scores_each_estimator_on_each_drive(tmp_path):
     for entry in report["stationary"]:
         assert set(entry) >= {"hold", "no_hold"}
         assert entry["no_hold"]["held_frames"] == entry["no_hold"]["lone_moving_frames"] == 0
+        assert entry["no_hold"]["slow_step_frames"] == 0
         assert len(entry["hold"]["stop_drift_m"]) == len(entry["no_hold"]["stop_drift_m"]) == entry["stops"]
     assert len(report["plots"]) == 2 and all((tmp_path / "plots").glob("*.png"))
 

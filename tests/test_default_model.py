@@ -1,5 +1,5 @@
 """The packaged learned model (model/assets/default.ckpt): what it is, that it runs out of the box, and that
-the stationary hold keeps it still at stops and costs the moving frames at most the creeping steps it holds."""
+the stationary hold keeps it still at stops and holds no frame where the car moves."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 
 from model.checkpoint import load_checkpoint_config, read_checkpoint
 from model.inference import LearnedEstimator
+from model.stationary import StationaryConfig, StationaryDetector
 from model.stop_metrics import STILL_M, ground_truth_stops, moving_step_error, stop_drift_m
 from model.synthetic import make_sequence
 from services.cli import build_app
@@ -60,7 +61,7 @@ def test_run_with_the_default_checkpoint_uses_the_learned_model(drive_with_a_sto
     assert len(np.loadtxt(tmp_path / "out" / "trajectory.kitti.txt")) == 12
 
 
-def test_stationary_hold_stops_the_drift_and_costs_moving_frames_at_most_the_steps_it_holds(drive_with_a_stop):
+def test_stationary_hold_stops_the_drift_and_costs_the_moving_frames_nothing(drive_with_a_stop):
     gt = drive_with_a_stop.ground_truth
     assert ground_truth_stops(gt.T_world_cam), "the drive has a stop"
     held_result = LearnedEstimator(DEFAULT_CHECKPOINT, device="cpu").estimate(drive_with_a_stop)
@@ -85,14 +86,40 @@ def test_stationary_hold_stops_the_drift_and_costs_moving_frames_at_most_the_ste
     assert overruled_still and all(true_steps[i] >= 0.005 for i in overruled_still), true_steps[overruled_still]
     held_still = [true_steps[i] for i, f in enumerate(held_result.frames[1:]) if f["stationary"]]
     assert max(held_still) < 0.005, max(held_still)
-    # A body settling on its suspension cannot be told from a sub-centimetre step by the image
-    # (model/stationary.py), so a creeping frame may still be held as rotating: that costs at most the held
-    # true steps.
+    # No frame where the car moves is held, so the moving frames' error is the network's own
     held_pairs = [i for i, f in enumerate(held_result.frames[1:]) if f["stationary"] or f.get("motion") == "rotating"]
     held_moving = [true_steps[i] for i in held_pairs if true_steps[i] >= STILL_M]
-    assert len(held_moving) <= 1 and max(held_moving, default=0.0) < 0.01, held_moving
-    assert moving_held["mean_m"] <= moving_free["mean_m"] + sum(held_moving) / moving_held["pairs"] + 1e-6, (
-        moving_held, moving_free)
+    assert held_moving == []
+    assert moving_held["mean_m"] == pytest.approx(moving_free["mean_m"], abs=1e-12), (moving_held, moving_free)
+
+
+@pytest.mark.parametrize("seed, rule", [(22, "slow step between moves"), (23, "slow step into the stop")])
+def test_the_slow_steps_around_a_stop_are_integrated(seed, rule):
+    """Steps of about a centimetre show too little parallax to read as moving. Seed 22's first step after
+    pulling away reads "rotating" between two "moving" ones (model.stationary.settle_slow_step); seed 23's last
+    step into its stop reads "rotating" by its parallax, but a rotation leaves too much of its image motion
+    unexplained (StationaryConfig.min_translation_share). Both are integrated, and no frame where the car moves
+    is held."""
+    drive = make_sequence("kitti-like", 90, seed=seed, size=(188, 620), stops="5.5:2")
+    gt = drive.ground_truth
+    true_steps = np.r_[0.0, np.linalg.norm(gt.relative_motions()[:, :3, 3], axis=1)]
+    held = LearnedEstimator(DEFAULT_CHECKPOINT, device="cpu").estimate(drive)
+    assert max(stop_drift_m(gt, held.trajectory)) < 0.05
+    held_moving = [i for i, f in enumerate(held.frames[1:], 1)
+                   if (f["stationary"] or f.get("motion") == "rotating") and true_steps[i] >= STILL_M]
+    assert held_moving == [], true_steps[held_moving]
+    if rule == "slow step between moves":
+        slow = [i for i, f in enumerate(held.frames) if f.get("slow_step")]
+        assert slow and held.info["slow_step_frames"] == len(slow)
+        assert all(held.frames[i]["image_motion"] == "rotating" and held.frames[i]["motion"] == "moving"
+                   and true_steps[i] > 0.005 for i in slow), (slow, true_steps[slow])
+    else:
+        ruled, unruled = (StationaryDetector(config, K=drive.calibration.K)
+                          for config in (StationaryConfig(), StationaryConfig(min_translation_share=np.inf)))
+        changed = [i for i, frame in enumerate(drive)
+                   if ruled.update_motion(frame.left) is not unruled.update_motion(frame.left)]
+        creeping = [i for i in changed if true_steps[i] >= STILL_M]
+        assert creeping and all(true_steps[i] > 0.01 and held.frames[i]["motion"] == "moving" for i in creeping)
 
 
 def test_cloud_shadows_over_a_stop_do_not_move_the_held_pose():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -236,6 +238,39 @@ def test_pitching_after_standing_still_is_pulling_away(renderer):
     det.update_motion(_view(renderer, seed=1))
     assert det.update_motion(_view(renderer, seed=2)) is CameraMotion.STATIONARY
     assert det.update_motion(pulling_away) is CameraMotion.ROTATING
+
+
+def test_a_slow_step_into_a_stop_is_moving_and_a_settling_body_is_rotating(renderer):
+    """Right after a moving frame, displacement and parallax come from the same tracks: a creeping step of a few
+    millimetres (its body still pitching slowly) leaves a good share of its image motion once the best rotation
+    is removed, a settling body's pitch almost none, though both stay under the parallax threshold."""
+    config = StationaryConfig()
+
+    def after_a_move(current: np.ndarray,
+                     config: StationaryConfig = config) -> tuple[CameraMotion, MotionEvidence]:
+        det = StationaryDetector(config, K=_K(renderer))
+        det.update_motion(_view(renderer, seed=1))
+        assert det.update_motion(_view(renderer, z_m=0.3, seed=2)) is CameraMotion.MOVING
+        return det.update_motion(current), det.last_evidence
+
+    for z_m, pitch_deg in ((0.008, 0.04), (0.005, 0.03)):
+        creep = _view(renderer, z_m=0.3 + z_m, pitch_deg=pitch_deg, seed=3)
+        motion, evidence = after_a_move(creep)
+        assert evidence.median_parallax_px < config.max_median_parallax_px  # rotation-like by parallax alone
+        assert evidence.median_parallax_px >= config.min_translation_share * evidence.median_displacement_px
+        assert motion is CameraMotion.MOVING, evidence
+        assert after_a_move(creep, replace(config, min_translation_share=np.inf))[0] is CameraMotion.ROTATING
+    for pitch_deg in (0.14, 0.05):
+        motion, evidence = after_a_move(_view(renderer, z_m=0.3, pitch_deg=pitch_deg, seed=3))
+        assert motion is CameraMotion.ROTATING, (pitch_deg, evidence)
+    # measured against an older position reference (after a rotation), the two medians are not comparable
+    det = StationaryDetector(config, K=_K(renderer))
+    for frame in (_view(renderer, seed=1), _view(renderer, z_m=0.3, seed=2)):
+        det.update_motion(frame)
+    assert det.update_motion(_view(renderer, z_m=0.3, pitch_deg=0.14, seed=3)) is CameraMotion.ROTATING
+    assert det.update_motion(_view(renderer, z_m=0.305, pitch_deg=0.1, seed=4)) is CameraMotion.ROTATING
+    evidence = det.last_evidence
+    assert evidence.median_parallax_px >= config.min_translation_share * evidence.median_displacement_px
 
 
 def test_a_lone_moving_verdict_is_read_with_its_neighbours():

@@ -102,7 +102,8 @@ def test_stationary_frames_are_held(checkpoint):
 
 def test_a_lone_moving_verdict_inside_a_stop_is_held(checkpoint):
     """Cloud shadows over a waiting car (the malaga-like preset) make a lone "moving" verdict now and then;
-    TAPE's estimator reads it with its neighbours, as the F2FPE one does (model.stationary.settle_lone_moving)."""
+    TAPE's estimator reads it with its neighbours, as the F2FPE one does
+    (model.stationary.settle_with_neighbours)."""
     path, _ = checkpoint
     drive = make_sequence("malaga-like", 90, seed=21, size=(192, 256), stops="1:7")
     ((first, last),) = ground_truth_stops(drive.ground_truth.T_world_cam)
@@ -115,3 +116,16 @@ def test_a_lone_moving_verdict_inside_a_stop_is_held(checkpoint):
     # the untrained TAPE reads every pair as 0.4 m forward: only the held frames keep the pose
     positions = result.trajectory.T_world_cam[:, :3, 3]
     assert np.linalg.norm(positions[last] - positions[first + 10]) < 1e-3
+
+
+def test_a_slow_step_between_moves_is_integrated(checkpoint):
+    """The first step after pulling away reads "rotating" between two "moving" ones; TAPE's estimator keeps its
+    translation, as the F2FPE one does (model.stationary.settle_slow_step)."""
+    path, _ = checkpoint
+    drive = make_sequence("kitti-like", 90, seed=22, size=(188, 620), stops="5.5:2")
+    true_steps = np.r_[0.0, np.linalg.norm(drive.ground_truth.relative_motions()[:, :3, 3], axis=1)]
+    result = TapeEstimator(path, device="cpu").estimate(drive)
+    slow = [i for i, f in enumerate(result.frames) if f.get("slow_step")]
+    assert slow and result.info["slow_step_frames"] == len(slow)
+    assert all(result.frames[i]["image_motion"] == "rotating" and result.frames[i]["translation_m"] > 0.0
+               and true_steps[i] > 0.005 for i in slow), (slow, true_steps[slow])
