@@ -351,9 +351,9 @@ def confirm_motion(motion: CameraMotion, T_t_t1: np.ndarray, previous: CameraMot
     """The detector's verdict on a frame pair, checked against the estimator's own step ``T_t_t1 (4,4)``
     (translation in metres): ``STATIONARY`` becomes ``MOVING`` when it follows motion (``previous``, the
     verdict on the pair before as the detector gave it, read with its neighbours by
-    :func:`settle_lone_moving` where the caller does, is ``MOVING``, or ``None`` for the first pair) and the step is at
-    least ``config.max_stationary_step_m`` long, unless the two images are ``identical`` (a duplicated frame is
-    proof of no motion). Other verdicts pass unchanged (see the module docstring)."""
+    :func:`settle_with_neighbours` where the caller does, is ``MOVING``, or ``None`` for the first pair) and the
+    step is at least ``config.max_stationary_step_m`` long, unless the two images are ``identical`` (a
+    duplicated frame is proof of no motion). Other verdicts pass unchanged (see the module docstring)."""
     config = config or StationaryConfig()
     T_t_t1 = np.asarray(T_t_t1)
     if T_t_t1.shape != (4, 4):
