@@ -90,19 +90,23 @@ stood still came after a single stationary frame, a creeping step.
 body swings back by a larger angle in one frame (0.14 degrees per frame on the rendered drives). Both read as
 rotation by their parallax, and the network cannot tell them apart (on kitti-like drives it says 1-11 mm on
 such still frames).
-What does tell them apart is how much of the image motion a rotation explains: measured against a frame
-judged moving (the still and position references are then the same frame, so both medians come from the
-same tracks), a ``ROTATING`` verdict becomes ``MOVING`` when its median parallax is at least
-``min_translation_share = 0.2`` of its median displacement. Measured with the detector alone on kitti-like
-drives 1000-1031 and the bench's kitti-like (1, 3, 4) and malaga-like (1, 2) drives, before this rule: of the
-42 such verdicts, the 31 where the car stood still (true step under 1 mm) had shares of 0.03-0.12; 9 of the
-11 where it moved had 0.27-0.73 (4.5 mm to 6.2 cm) and are now integrated, and two 2.5 mm steps had 0.12 and
-are still held. A pure rotation leaves only tracking noise (about 0.03 px here, with 2 grey levels of sensor
-noise), so its share stays under 0.2 wherever its displacement is above ``max_median_displacement_px``: on the
-test renderer a pitch of 0.025 degrees, the least that is not stationary, gives 0.19. Every stop in the
-rendered world brakes at the same rate, so the gap between the two groups was measured on one kind of stop;
-a noisier camera raises the noise share, and a gentle stop's settling frame could then read as moving and
-integrate the network's step on it.
+What does tell them apart is how much of the image motion a rotation explains. Right after a frame judged
+moving, the still and position references are both that frame, so both medians come from the same tracks;
+a ``ROTATING`` verdict then becomes ``MOVING`` when its median parallax is at least
+``min_translation_share = 0.15`` of its median displacement. Measured with the detector alone (this rule off)
+on kitti-like drives 1000-1031 (192x640), the bench's kitti-like drives 1, 3, 4 (at 188x620 and at 1241x376)
+and its malaga-like drives 1, 2: of the 47 such verdicts, the 32 where the car stood still (true step under
+1 mm) had shares of 0.03-0.12; 13 of the 15 where it moved had 0.18-0.73 (4.5 mm to 6.2 cm) and are now
+integrated, and two 2.5 mm steps at 0.12 are still held. After a frame judged stationary the parallax may
+hold translation that the held pair lost, so the rule waits for a frame judged moving.
+
+Limits: the rendered world brakes every stop at 2.5 m/s^2, so every settling frame swings by about 0.14
+degrees. On kitti-like drives 21-26 rendered with gentler braking (90 frames, a 2 s stop at 5.5 s), the
+settling frames right after a moving one had shares of 0.09-0.14 at 1.5 m/s^2, but 0.15, 0.19 and 0.25 at
+1.0 m/s^2: two of those three read as moving, and the network's step on them (1-3 mm) is integrated. A pure
+rotation leaves only tracking noise (about 0.03 px with 2 grey levels of sensor noise): on the test renderer
+a pitch of 0.04 degrees gives a share of 0.12, 0.03 degrees 0.17, and 0.025 degrees, the least that is not
+stationary, 0.19.
 
 **A slow step between moves.** A ``ROTATING`` verdict after a pair finally judged ``MOVING`` and before two
 more ``MOVING`` ones is a step whose parallax stayed under the threshold while the car drove on either side
@@ -144,9 +148,9 @@ class StationaryConfig:
         max_forward_backward_px: a track whose backward track misses its start by more is dropped, pixels.
         max_stationary_step_m: :func:`confirm_motion` overrules a ``STATIONARY`` verdict when the
             estimator's own step is at least this long, metres.
-        min_translation_share: a ``ROTATING`` verdict measured against a frame judged moving becomes
-            ``MOVING`` when its median parallax is at least this fraction of its median displacement (a slow
-            step into a stop; see :class:`StationaryDetector`).
+        min_translation_share: a ``ROTATING`` verdict right after a frame judged moving becomes ``MOVING``
+            when its median parallax is at least this fraction of its median displacement (a slow step into
+            a stop; see :class:`StationaryDetector`).
     """
 
     working_width: int = 640
@@ -158,7 +162,7 @@ class StationaryConfig:
     min_corner_distance_px: float = 12.0
     max_forward_backward_px: float = 0.5
     max_stationary_step_m: float = 0.005
-    min_translation_share: float = 0.2
+    min_translation_share: float = 0.15
 
 
 @dataclass(frozen=True)
@@ -436,9 +440,9 @@ class StationaryDetector:
     Both move to the current frame when it is judged moving (and has enough corners of its own); the still
     reference alone moves when it is judged rotating. A frame that would be judged rotating after two or more
     judged stationary is judged moving (the car is pulling away), but moves the references as a rotating one.
-    One that would be judged rotating against a single reference frame (both references the same, fewer than
-    two stationary frames since) is judged moving when its parallax is at least
-    ``config.min_translation_share`` of its displacement (a slow step into a stop).
+    One that would be judged rotating right after a frame judged moving (both references are then that
+    frame) is judged moving when its parallax is at least ``config.min_translation_share`` of its
+    displacement (a slow step into a stop).
     Frames without texture (black or uniform images) change neither, and never count as stationary.
 
     Args:
@@ -499,10 +503,11 @@ class StationaryDetector:
                 evidence = replace(evidence, median_parallax_px=parallax)
         self.last_evidence = evidence
         motion = classify_motion(evidence, cfg)
-        if motion is CameraMotion.ROTATING and self._position is still and self._stationary_run < 2 \
+        if motion is CameraMotion.ROTATING and self._position is still and self._stationary_run == 0 \
                 and evidence.median_parallax_px >= cfg.min_translation_share * evidence.median_displacement_px:
-            # a slow step into a stop: both medians come from the same tracks, and too much of the image
-            # motion is left once the best rotation is removed for the camera centre to have stood still
+            # a slow step into a stop: right after a frame judged moving both medians come from the same
+            # tracks, and too much of the image motion is left once the best rotation is removed for the
+            # camera centre to have stood still
             motion = CameraMotion.MOVING
         if motion is not CameraMotion.STATIONARY:
             corners = detect_corners(cur, cfg)
