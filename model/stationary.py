@@ -440,9 +440,10 @@ class StationaryDetector:
     Both move to the current frame when it is judged moving (and has enough corners of its own); the still
     reference alone moves when it is judged rotating. A frame that would be judged rotating after two or more
     judged stationary is judged moving (the car is pulling away), but moves the references as a rotating one.
-    One that would be judged rotating right after a frame judged moving (both references are then that
-    frame) is judged moving when its parallax is at least ``config.min_translation_share`` of its
-    displacement (a slow step into a stop).
+    One that would be judged rotating right after a frame whose parallax judged it moving (both references
+    are then that frame) is judged moving when its parallax is at least ``config.min_translation_share`` of
+    its displacement (a slow step into a stop); a frame judged moving by that rule does not make the next one
+    eligible.
     Frames without texture (black or uniform images) change neither, and never count as stationary.
 
     Args:
@@ -462,12 +463,14 @@ class StationaryDetector:
         self._still: _Reference | None = None
         self._position: _Reference | None = None
         self._stationary_run = 0  # consecutive stationary verdicts up to the previous frame
+        self._after_parallax = False  # the previous frame's parallax (not a rule) judged it moving
 
     def reset(self) -> None:
         """Forget the references (e.g. at a sequence boundary)."""
         self.last_evidence = None
         self._still = self._position = None
         self._stationary_run = 0
+        self._after_parallax = False
 
     def update(self, left: np.ndarray) -> bool:
         """Feed the next left image; True if the camera is judged stationary (see :meth:`update_motion`)."""
@@ -484,6 +487,7 @@ class StationaryDetector:
         """:meth:`update_motion` before its verdict is counted; moves the references."""
         cfg = self.config
         still = self._still
+        after_parallax, self._after_parallax = self._after_parallax, False
         if still is not None and still.raw.shape == left.shape and np.array_equal(still.raw, left):
             self.last_evidence = MotionEvidence(0.0, cfg.min_points, True)
             return CameraMotion.STATIONARY
@@ -503,11 +507,12 @@ class StationaryDetector:
                 evidence = replace(evidence, median_parallax_px=parallax)
         self.last_evidence = evidence
         motion = classify_motion(evidence, cfg)
-        if motion is CameraMotion.ROTATING and self._position is still and self._stationary_run == 0 \
+        self._after_parallax = motion is CameraMotion.MOVING
+        if motion is CameraMotion.ROTATING and after_parallax and self._position is still \
                 and evidence.median_parallax_px >= cfg.min_translation_share * evidence.median_displacement_px:
-            # a slow step into a stop: right after a frame judged moving both medians come from the same
-            # tracks, and too much of the image motion is left once the best rotation is removed for the
-            # camera centre to have stood still
+            # a slow step into a stop: right after a frame whose parallax showed motion both medians come
+            # from the same tracks, and too much of the image motion is left once the best rotation is
+            # removed for the camera centre to have stood still
             motion = CameraMotion.MOVING
         if motion is not CameraMotion.STATIONARY:
             corners = detect_corners(cur, cfg)

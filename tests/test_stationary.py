@@ -263,6 +263,14 @@ def test_a_slow_step_into_a_stop_is_moving_and_a_settling_body_is_rotating(rende
     for pitch_deg in (0.14, 0.05):
         motion, evidence = after_a_move(_view(renderer, z_m=0.3, pitch_deg=pitch_deg, seed=3))
         assert motion is CameraMotion.ROTATING, (pitch_deg, evidence)
+    # the rule does not chain: a frame it judged moving does not make the next one eligible
+    det = StationaryDetector(config, K=_K(renderer))
+    frames = (_view(renderer, seed=1), _view(renderer, z_m=0.3, seed=2),
+              _view(renderer, z_m=0.308, pitch_deg=0.04, seed=3))
+    assert [det.update_motion(frame) for frame in frames] == [CameraMotion.MOVING] * 3
+    assert det.update_motion(_view(renderer, z_m=0.313, pitch_deg=0.07, seed=4)) is CameraMotion.ROTATING
+    evidence = det.last_evidence
+    assert evidence.median_parallax_px >= config.min_translation_share * evidence.median_displacement_px
     # after a frame judged stationary the parallax may hold translation the held pair lost: the rule waits
     det = StationaryDetector(config, K=_K(renderer))
     frames = (_view(renderer, seed=1), _view(renderer, z_m=0.3, seed=2), _view(renderer, z_m=0.3, seed=3))
