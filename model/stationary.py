@@ -98,15 +98,16 @@ on kitti-like drives 1000-1031 (192x640), the bench's kitti-like drives 1, 3, 4 
 and its malaga-like drives 1, 2: of the 47 such verdicts, the 32 where the car stood still (true step under
 1 mm) had shares of 0.03-0.12; 13 of the 15 where it moved had 0.18-0.73 (4.5 mm to 6.2 cm) and are now
 integrated, and two 2.5 mm steps at 0.12 are still held. After a frame judged stationary the parallax may
-hold translation that the held pair lost, so the rule waits for a frame judged moving.
+hold translation that the held pair lost, so the rule waits for a frame whose parallax judged it moving.
 
 Limits: the rendered world brakes every stop at 2.5 m/s^2, so every settling frame swings by about 0.14
 degrees. On kitti-like drives 21-26 rendered with gentler braking (90 frames, a 2 s stop at 5.5 s), the
 settling frames right after a moving one had shares of 0.09-0.14 at 1.5 m/s^2, but 0.15, 0.19 and 0.25 at
-1.0 m/s^2: two of those three read as moving, and the network's step on them (1-3 mm) is integrated. A pure
-rotation leaves only tracking noise (about 0.03 px with 2 grey levels of sensor noise): on the test renderer
-a pitch of 0.04 degrees gives a share of 0.12, 0.03 degrees 0.17, and 0.025 degrees, the least that is not
-stationary, 0.19.
+1.0 m/s^2: two of those three read as moving, and those stops drift 0.39 and 0.68 cm instead of 0.28 and
+0.29 cm. When a frame the rule judged moving still made the next one eligible (commit 8146c96), the rule ran
+on through the whole settling there, and those stops drifted 1.17 and 1.35 cm. A pure rotation leaves only
+tracking noise (about 0.03 px with 2 grey levels of sensor noise): on the test renderer a pitch of 0.04
+degrees gives a share of 0.12, 0.03 degrees 0.17, and 0.025 degrees, the least that is not stationary, 0.19.
 
 **A slow step between moves.** A ``ROTATING`` verdict after a pair finally judged ``MOVING`` and before two
 more ``MOVING`` ones is a step whose parallax stayed under the threshold while the car drove on either side
