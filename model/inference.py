@@ -48,8 +48,8 @@ from model.networks.depth_net import disparity_to_depth
 from model.networks.framework import VOFramework
 from model.pose_refinement import RefinementConfig, refine_relative_poses, rgb_to_gray
 from model.sequence import StereoSequence
-from model.stationary import NEIGHBOUR_FLAGS, CameraMotion, StationaryDetector, confirm_motion, hold_step, \
-    settle_with_neighbours
+from model.stationary import NEIGHBOUR_FLAGS, CameraMotion, StationaryConfig, StationaryDetector, confirm_motion, \
+    hold_step, settle_with_neighbours
 from model.training.config import TrainConfig
 from model.training.data import resize_rgb
 from model.training.trainer import resolve_device
@@ -119,6 +119,8 @@ class LearnedEstimator:
         refinement: the refinement's settings.
         mirror_average: also run the pose network on each mirrored pair (flipped right images) and average
             the two readings (:mod:`model.mirror`; beyond the paper, twice the pose network's time).
+        stationary: the stop detector's thresholds (None: :class:`model.stationary.StationaryConfig`'s
+            defaults).
     """
 
     name = "learned"
@@ -126,7 +128,7 @@ class LearnedEstimator:
     def __init__(self, checkpoint_path: str | Path, device: str = "auto", batch_size: int = 8,
                  with_depth: bool = False, hold_stationary: bool = True, depth_sink: DepthSink | None = None,
                  refine: bool = False, refinement: RefinementConfig = RefinementConfig(),
-                 mirror_average: bool = False) -> None:
+                 mirror_average: bool = False, stationary: StationaryConfig | None = None) -> None:
         if batch_size < 1:
             raise ValueError("batch_size must be >= 1")
         self.checkpoint_path = Path(checkpoint_path)
@@ -138,6 +140,7 @@ class LearnedEstimator:
         self.refine = refine
         self.refinement = refinement
         self.mirror_average = mirror_average
+        self.stationary = stationary
 
     def _model(self) -> tuple[VOFramework, TrainConfig]:
         parts = ("pose", "depth") if self.with_depth or self.refine else ("pose",)
@@ -153,7 +156,7 @@ class LearnedEstimator:
         K = torch.tensor(calib.K, dtype=torch.float32, device=self.device)
         detector = None
         if self.hold_stationary:
-            detector = StationaryDetector(K=sequence.calibration.K)
+            detector = StationaryDetector(self.stationary, K=sequence.calibration.K)
         total = sequence.length
         indices: list[int] = []
         stamps: list[float] = []
@@ -178,7 +181,8 @@ class LearnedEstimator:
                 pair, vector, T_net, seconds = predicted.pop(0)
                 k = len(steps)
                 settled = settle_with_neighbours(pair.motion, integrated[-2:], verdicts[k + 1:k + 3])
-                motion = confirm_motion(settled, T_net, previous_settled, identical=pair.identical)
+                motion = confirm_motion(settled, T_net, previous_settled, identical=pair.identical,
+                                        config=self.stationary)
                 previous_settled = settled
                 integrated.append(motion)
                 T = hold_step(T_net, motion)

@@ -103,11 +103,12 @@ hold translation that the held pair lost, so the rule waits for a frame whose pa
 Limits: the rendered world brakes every stop at 2.5 m/s^2, so every settling frame swings by about 0.14
 degrees. On kitti-like drives 21-26 rendered with gentler braking (90 frames, a 2 s stop at 5.5 s), the
 settling frames right after a moving one had shares of 0.09-0.14 at 1.5 m/s^2, but 0.15, 0.19 and 0.25 at
-1.0 m/s^2: two of those three read as moving, and those stops drift 0.39 and 0.68 cm instead of 0.28 and
-0.29 cm. When a frame the rule judged moving still made the next one eligible (commit 8146c96), the rule ran
-on through the whole settling there, and those stops drifted 1.17 and 1.35 cm. A pure rotation leaves only
-tracking noise (about 0.03 px with 2 grey levels of sensor noise): on the test renderer a pitch of 0.04
-degrees gives a share of 0.12, 0.03 degrees 0.17, and 0.025 degrees, the least that is not stationary, 0.19.
+1.0 m/s^2 (the detector alone): two of those three read as moving, and those stops drift 0.39 and 0.68 cm
+instead of 0.28 and 0.29 cm (``python scripts/gentle_stops.py --brake 1.0``). When a frame the rule judged
+moving still made the next one eligible (commit 8146c96), the rule ran on through the whole settling there,
+and those stops drifted 1.17 and 1.35 cm. A pure rotation leaves only tracking noise (about 0.03 px with 2
+grey levels of sensor noise): on the test renderer a pitch of 0.04 degrees gives a share of 0.12, 0.03
+degrees 0.17, and 0.025 degrees, the least that is not stationary, 0.19.
 
 **A slow step between moves.** A ``ROTATING`` verdict after a pair finally judged ``MOVING`` and before two
 more ``MOVING`` ones is a step whose parallax stayed under the threshold while the car drove on either side

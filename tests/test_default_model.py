@@ -11,7 +11,7 @@ from typer.testing import CliRunner
 
 from model.checkpoint import load_checkpoint_config, read_checkpoint
 from model.inference import LearnedEstimator
-from model.stationary import StationaryConfig, StationaryDetector
+from model.stationary import StationaryConfig
 from model.stop_metrics import STILL_M, ground_truth_stops, moving_step_error, stop_drift_m
 from model.synthetic import make_sequence
 from services.cli import build_app
@@ -114,12 +114,11 @@ def test_the_slow_steps_around_a_stop_are_integrated(seed, rule):
         assert all(held.frames[i]["image_motion"] == "rotating" and held.frames[i]["motion"] == "moving"
                    and true_steps[i] > 0.005 for i in slow), (slow, true_steps[slow])
     else:
-        ruled, unruled = (StationaryDetector(config, K=drive.calibration.K)
-                          for config in (StationaryConfig(), StationaryConfig(min_translation_share=np.inf)))
-        changed = [i for i, frame in enumerate(drive)
-                   if ruled.update_motion(frame.left) is not unruled.update_motion(frame.left)]
-        creeping = [i for i in changed if true_steps[i] >= STILL_M]
-        assert creeping and all(true_steps[i] > 0.01 and held.frames[i]["motion"] == "moving" for i in creeping)
+        unruled = LearnedEstimator(DEFAULT_CHECKPOINT, device="cpu",
+                                   stationary=StationaryConfig(min_translation_share=np.inf)).estimate(drive)
+        creeping = [i for i, (f, g) in enumerate(zip(held.frames, unruled.frames))
+                    if f.get("motion") == "moving" and g.get("motion") == "rotating"]
+        assert creeping and all(true_steps[i] > 0.01 for i in creeping), (creeping, true_steps[creeping])
 
 
 def test_cloud_shadows_over_a_stop_do_not_move_the_held_pose():
