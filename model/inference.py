@@ -49,7 +49,7 @@ from model.networks.framework import VOFramework
 from model.pose_refinement import RefinementConfig, refine_relative_poses, rgb_to_gray
 from model.sequence import StereoSequence
 from model.stationary import NEIGHBOUR_FLAGS, CameraMotion, StationaryConfig, StationaryDetector, confirm_motion, \
-    hold_step, settle_with_neighbours
+    hold_step, neighbour_flag_counts, settle_with_neighbours
 from model.training.config import TrainConfig
 from model.training.data import resize_rgb
 from model.training.trainer import resolve_device
@@ -251,8 +251,7 @@ class LearnedEstimator:
             "stationary_frames": int(sum(f["stationary"] for f in frames)),
             "rotation_only_frames": int(sum(f.get("motion") == CameraMotion.ROTATING.value for f in frames)),
             "overruled_frames": int(sum("image_motion" in f for f in frames)),
-            "lone_moving_frames": int(sum(f.get("lone_moving", False) for f in frames)),
-            "slow_step_frames": int(sum(f.get("slow_step", False) for f in frames)),
+            **neighbour_flag_counts(frames),
             "network_pairs_per_s": len(steps) / network_s if network_s > 0 else None,
             "elapsed_s": elapsed,
         }

@@ -417,6 +417,12 @@ NEIGHBOUR_FLAGS = {CameraMotion.MOVING: "lone_moving", CameraMotion.ROTATING: "s
 detector's verdict (it changes no other kind)."""
 
 
+def neighbour_flag_counts(frames: Sequence[dict]) -> dict[str, int]:
+    """How many of an estimator's per-frame dicts carry each of :data:`NEIGHBOUR_FLAGS`, keyed
+    ``"<flag>_frames"`` (``lone_moving_frames``, ``slow_step_frames``), as the estimators' ``info`` reports them."""
+    return {f"{flag}_frames": int(sum(f.get(flag, False) for f in frames)) for flag in NEIGHBOUR_FLAGS.values()}
+
+
 def scale_intrinsics(K: np.ndarray, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> np.ndarray:
     """Intrinsics ``K (3,3)`` of an ``from_hw`` image for the same image resized to ``to_hw`` (``(h, w)``
     pixels), in the pixel-corner convention of ``cv2.resize``."""

@@ -28,7 +28,7 @@ from model.inference import load_cached
 from model.networks.framework import flow_scale_px
 from model.networks.tape import make_df_groups
 from model.sequence import StereoSequence
-from model.stationary import NEIGHBOUR_FLAGS, CameraMotion, StationaryDetector, hold_step, \
+from model.stationary import NEIGHBOUR_FLAGS, CameraMotion, StationaryDetector, hold_step, neighbour_flag_counts, \
     settle_with_neighbours
 from model.training.data import resize_rgb
 from model.training.trainer import resolve_device
@@ -115,8 +115,7 @@ class TapeEstimator:
                 "preset": config.preset, "window": window, "pairs": len(steps),
                 "hold_stationary": self.hold_stationary,
                 "stationary_frames": int(sum(f["stationary"] for f in frames)),
-                "lone_moving_frames": int(sum(f.get("lone_moving", False) for f in frames)),
-                "slow_step_frames": int(sum(f.get("slow_step", False) for f in frames)),
+                **neighbour_flag_counts(frames),
                 "elapsed_s": time.perf_counter() - started}
         return EstimateResult(trajectory=trajectory, frames=frames, info=info)
 
