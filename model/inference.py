@@ -167,6 +167,7 @@ class LearnedEstimator:
         verdicts: list[CameraMotion] = []  # the detector's verdict on every pair queued so far
         integrated: list[CameraMotion] = []  # the verdicts integrated, for decided pairs
         previous_settled: CameraMotion | None = None  # the last decided pair's verdict read with its neighbours
+        previous_overruled_m: float | None = None  # its network step, metres, where confirm_motion overruled it
         depth_queue: list[tuple[int, torch.Tensor]] = []
         prev: torch.Tensor | None = None
         prev_mirrored: torch.Tensor | None = None
@@ -176,14 +177,15 @@ class LearnedEstimator:
 
         def decide(final: bool) -> None:
             """Integrate the predicted pairs whose next verdict is known (all of them when ``final``)."""
-            nonlocal previous_settled
+            nonlocal previous_settled, previous_overruled_m
             while predicted and (final or len(steps) + 2 < len(verdicts)):
                 pair, vector, T_net, seconds = predicted.pop(0)
                 k = len(steps)
                 settled = settle_with_neighbours(pair.motion, integrated[-2:], verdicts[k + 1:k + 3])
                 motion = confirm_motion(settled, T_net, previous_settled, identical=pair.identical,
-                                        config=self.stationary)
+                                        config=self.stationary, previous_overruled_m=previous_overruled_m)
                 previous_settled = settled
+                previous_overruled_m = float(np.linalg.norm(T_net[:3, 3])) if motion is not settled else None
                 integrated.append(motion)
                 T = hold_step(T_net, motion)
                 steps.append(T)

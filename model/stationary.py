@@ -353,19 +353,26 @@ def hold_step(T_t_t1: np.ndarray, motion: CameraMotion) -> np.ndarray:
 
 
 def confirm_motion(motion: CameraMotion, T_t_t1: np.ndarray, previous: CameraMotion | None,
-                   identical: bool = False, config: StationaryConfig | None = None) -> CameraMotion:
+                   identical: bool = False, config: StationaryConfig | None = None,
+                   previous_overruled_m: float | None = None) -> CameraMotion:
     """The detector's verdict on a frame pair, checked against the estimator's own step ``T_t_t1 (4,4)``
-    (translation in metres): ``STATIONARY`` becomes ``MOVING`` when it follows motion (``previous``, the
-    verdict on the pair before as the detector gave it, read with its neighbours by
-    :func:`settle_with_neighbours` where the caller does, is ``MOVING``, or ``None`` for the first pair) and the
-    step is at least ``config.max_stationary_step_m`` long, unless the two images are ``identical`` (a
-    duplicated frame is proof of no motion). Other verdicts pass unchanged (see the module docstring)."""
+    (translation in metres): ``STATIONARY`` becomes ``MOVING`` when the step is at least
+    ``config.max_stationary_step_m`` long and the verdict follows motion, unless the two images are
+    ``identical`` (a duplicated frame is proof of no motion). It follows motion when ``previous``, the verdict
+    on the pair before as the detector gave it (read with its neighbours by :func:`settle_with_neighbours`
+    where the caller does), is ``MOVING`` or ``None`` (the first pair), or when this function overruled that
+    verdict, whose step was ``previous_overruled_m`` metres long (``None`` where it was not overruled), and this
+    step is shorter: a car creeping to a stop. Other verdicts pass unchanged (see the module docstring)."""
     config = config or StationaryConfig()
     T_t_t1 = np.asarray(T_t_t1)
     if T_t_t1.shape != (4, 4):
         raise ValueError(f"expected a (4,4) transform, got {T_t_t1.shape}")
-    if motion is CameraMotion.STATIONARY and not identical and previous in (CameraMotion.MOVING, None) \
-            and np.linalg.norm(T_t_t1[:3, 3]) >= config.max_stationary_step_m:
+    if motion is not CameraMotion.STATIONARY or identical:
+        return motion
+    step_m = float(np.linalg.norm(T_t_t1[:3, 3]))
+    after_motion = previous in (CameraMotion.MOVING, None) \
+        or (previous_overruled_m is not None and step_m < previous_overruled_m)
+    if after_motion and step_m >= config.max_stationary_step_m:
         return CameraMotion.MOVING
     return motion
 
