@@ -9,9 +9,9 @@ the network input size; DepthNet, the Final Flow Generator and TAPE are not buil
 held at the identity (``hold_stationary``, on by default), which the paper names as its failure case on
 KITTI 07; when it judges that the camera only rotated (a stopping car pitching on its suspension), the
 step keeps the network's rotation and its translation is zeroed. A "stationary" verdict right after a
-"moving" one stands only where the network's own step is shorter than 5 mm
-(:func:`model.stationary.confirm_motion`): a slow last step before a stop barely moves the image, but the
-network sees it. Each verdict is read with its neighbours (:func:`model.stationary.settle_with_neighbours`): a
+"moving" one, or after one that this check overruled while the steps shrink, stands only where the network's
+own step is shorter than 5 mm (:func:`model.stationary.confirm_motion`): a slow last step before a stop
+barely moves the image, but the network sees it. Each verdict is read with its neighbours (:func:`model.stationary.settle_with_neighbours`): a
 lone "moving" inside a stop is held, and a "rotating" between moving ones, a slow step, is integrated as
 moving. So each pair is integrated once the next two frames have been read.
 
@@ -112,7 +112,8 @@ class LearnedEstimator:
             and ``depth_sink`` (if given) receives each depth map.
         hold_stationary: hold the pose when :class:`model.stationary.StationaryDetector` says the camera
             stands still, and the position when it says the camera only rotated; a "stationary" right after a
-            "moving" is checked against the network's step (:func:`model.stationary.confirm_motion`).
+            "moving" (or after one that check overruled, while the steps shrink) is checked against the
+            network's step (:func:`model.stationary.confirm_motion`).
         depth_sink: see :data:`DepthSink`.
         refine: refine each network pose by direct photometric alignment with DepthNet's depth of the pair's
             second frame (:mod:`model.pose_refinement`; beyond the paper, builds DepthNet).

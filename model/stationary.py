@@ -51,7 +51,12 @@ frames judged stationary while the car stood still, the network's step was at mo
 1.9 mm); on the 14 judged stationary while the car moved 1.3-4.3 cm, it said 1.0-4.7 cm.
 
 Only the frame after motion is checked: the creep is held back against the still reference, so it shows
-only there. Inside a stop the image verdict stands, so a network that is off on an unfamiliar rig cannot
+only there. A car that brakes gently creeps to the stop over several frames that read stationary, so a
+``STATIONARY`` verdict after one the step overruled is checked too, as long as the step is shorter than that
+one (a braking car's steps shrink); the chain ends at the first step under the limit. On kitti-like drives
+21-26 braked at 1.0 m/s^2 (``python scripts/gentle_stops.py --brake 1.0``) the image called steps of 25.5 and
+then 15.5 mm stationary on seeds 23 and 24; the network said 20 and 11, 17 and 14 mm, and both steps are now
+integrated. Inside a stop the image verdict stands, so a network that is off on an unfamiliar rig cannot
 undo the whole stop. On the malaga-like bench drives, before fine-tuning, the default network says up to
 28 cm on frames where the car stands still, and cloud shadows make a "moving" verdict inside a stop now and
 then; the frame after it would then be checked against such a step. Reading those lone verdicts with their

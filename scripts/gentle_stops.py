@@ -1,7 +1,7 @@
 """The stationary hold on stops braked more gently than the rendered world's 2.5 m/s^2.
 
-Every stop ``tgvo synth`` and the accuracy bench render brakes at ``MotionConfig.brake_mps2 = 2.5``, so every
-settling body swings by the same angle. This script renders short kitti-like drives with one stop at another
+Every stop the accuracy bench renders brakes at ``MotionConfig.brake_mps2 = 2.5`` (``tgvo synth``'s default;
+its ``--brake`` renders others), so every settling body swings by the same angle. This script renders short kitti-like drives with one stop at another
 braking rate and runs the learned estimator three ways on each:
 
 * ``hold``: as shipped;

@@ -4,6 +4,7 @@ the stationary hold keeps it still at stops and holds no frame where the car mov
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -14,6 +15,7 @@ from model.inference import LearnedEstimator
 from model.stationary import StationaryConfig
 from model.stop_metrics import STILL_M, ground_truth_stops, moving_step_error, stop_drift_m
 from model.synthetic import make_sequence
+from model.synthetic.motion import MotionConfig
 from services.cli import build_app
 from services.worker.pipeline import DEFAULT_CHECKPOINT
 
@@ -119,6 +121,24 @@ def test_the_slow_steps_around_a_stop_are_integrated(seed, rule):
         creeping = [i for i, (f, g) in enumerate(zip(held.frames, unruled.frames))
                     if f.get("motion") == "moving" and g.get("motion") == "rotating"]
         assert creeping and all(true_steps[i] > 0.01 for i in creeping), (creeping, true_steps[creeping])
+
+
+def test_a_gentle_creep_to_a_stop_is_integrated():
+    """Braking at 1 m/s^2, the car creeps to the stop in steps the image calls stationary (25 and 15 mm on
+    seed 24). The network's step overrules the first; the second follows an overruled one with a shorter step
+    and is checked too (model.stationary.confirm_motion), so neither is held."""
+    drive = make_sequence("kitti-like", 90, seed=24, size=(188, 620), stops="5.5:2",
+                          motion=replace(MotionConfig(), brake_mps2=1.0))
+    gt = drive.ground_truth
+    true_steps = np.r_[0.0, np.linalg.norm(gt.relative_motions()[:, :3, 3], axis=1)]
+    held = LearnedEstimator(DEFAULT_CHECKPOINT, device="cpu").estimate(drive)
+    overruled = [i for i, f in enumerate(held.frames) if f.get("image_motion") == "stationary"
+                 and f["motion"] == "moving"]
+    assert any(i - 1 in overruled for i in overruled), overruled  # a chain of creeping steps
+    assert all(true_steps[i] > 0.01 for i in overruled), (overruled, true_steps[overruled])
+    held_creep = [i for i, f in enumerate(held.frames[1:], 1) if f["stationary"] and true_steps[i] >= 0.01]
+    assert held_creep == [], true_steps[held_creep]
+    assert max(stop_drift_m(gt, held.trajectory)) < 0.05
 
 
 def test_cloud_shadows_over_a_stop_do_not_move_the_held_pose():

@@ -224,6 +224,20 @@ def test_a_stationary_verdict_stands_only_where_the_estimators_step_is_short(ren
         confirm_motion(stationary, step[:3], None)
 
 
+def test_a_creep_to_a_stop_is_checked_while_its_steps_shrink():
+    """A car braking gently creeps for several frames the image calls stationary: after a "stationary" the
+    estimator's step overruled, the next one is checked too, as long as the step is shorter than that one."""
+    moving, stationary = CameraMotion.MOVING, CameraMotion.STATIONARY
+    creep = make_transform(np.eye(3), [0.0, 0.0, 0.015])
+    assert confirm_motion(stationary, creep, stationary, previous_overruled_m=0.025) is moving
+    # the chain ends at the first step under the limit, or at one that does not shrink
+    last = make_transform(np.eye(3), [0.0, 0.0, 0.004])
+    assert confirm_motion(stationary, last, stationary, previous_overruled_m=0.015) is stationary
+    assert confirm_motion(stationary, creep, stationary, previous_overruled_m=0.015) is stationary
+    assert confirm_motion(stationary, creep, stationary, previous_overruled_m=None) is stationary
+    assert confirm_motion(stationary, creep, stationary, identical=True, previous_overruled_m=0.025) is stationary
+
+
 def test_pitching_after_standing_still_is_pulling_away(renderer):
     """After two or more stationary frames, a pitch the image reads as rotation alone is the car driving off:
     its first steps are too short to show parallax, so the detector says moving and the estimator keeps the step."""

@@ -372,6 +372,28 @@ def test_cli_synth_writes_the_kitti_layout(tmp_path):
     assert bad.exit_code == 2 and "tiff" in bad.output
 
 
+def test_cli_synth_brake_sets_how_hard_the_car_slows_for_a_stop(tmp_path):
+    from typer.testing import CliRunner
+
+    from services.cli import build_app
+
+    def decelerations(brake: list[str], out: Path) -> np.ndarray:
+        """m/s^2 between the frames of a drive that stops at 2 s, from the written poses (10 Hz)."""
+        args = ["synth", "--out", str(out), "--frames", "40", "--size", "48x160", "--stops", "2:1", "--workers",
+                "1", "--quiet", *brake]
+        result = CliRunner().invoke(build_app(), args)
+        assert result.exit_code == 0, result.output
+        poses = np.loadtxt(out / "poses" / "00.txt").reshape(-1, 3, 4)
+        speeds = np.linalg.norm(np.diff(poses[:, :, 3], axis=0), axis=1) / 0.1
+        return -np.diff(speeds) / 0.1
+
+    default, gentle = decelerations([], tmp_path / "default"), decelerations(["--brake", "1.0"], tmp_path / "b1")
+    assert 2.0 < default.max() <= 2.5 + 0.05
+    assert 0.8 < gentle.max() <= 1.0 + 0.05
+    bad = CliRunner().invoke(build_app(), ["synth", "--out", str(tmp_path / "bad"), "--brake", "0"])
+    assert bad.exit_code == 2 and "--brake must be > 0" in bad.output
+
+
 def test_cli_synth_quiet_has_no_progress_bar(tmp_path):
     from typer.testing import CliRunner
 

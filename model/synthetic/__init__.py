@@ -148,14 +148,15 @@ def make_scenario(preset: str = "kitti-like", frames: int = 100, seed: int = 0,
 
 def make_sequence(preset: str = "kitti-like", frames: int = 100, seed: int = 0,
                   size: tuple[int, int] | None = None, stops="auto", lighting: str | None = None,
-                  noise: float | None = None, suspension: bool = True, workers: int = 1) -> StereoSequence:
+                  noise: float | None = None, suspension: bool = True, workers: int = 1,
+                  motion: MotionConfig | None = None) -> StereoSequence:
     """A streaming synthetic :class:`StereoSequence` with ``ground_truth`` and calibration set.
 
     Frames render lazily while iterating (well under 0.1 s of CPU per pair at 256x512, about 0.3 s at 1241x376);
     ``workers > 1`` renders them in that many processes (same frames, in order). See the module doc for
     the other arguments; :func:`make_scenario` gives the same drive with access to depth and flow.
     """
-    scenario = make_scenario(preset, frames, seed, size, stops, lighting, noise, suspension)
+    scenario = make_scenario(preset, frames, seed, size, stops, lighting, noise, suspension, motion)
     if workers <= 1:
         return scenario.sequence()
     from model.synthetic.parallel import parallel_sequence

@@ -18,6 +18,7 @@ import os
 import platform
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import Optional
 
@@ -99,6 +100,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         noise: Optional[float] = typer.Option(None, "--noise", help="sensor noise std in [0,1] units"),
         flow: bool = typer.Option(False, "--flow", help="also write flow_2/ (KITTI flow PNGs; kitti format only)"),
         suspension: bool = typer.Option(True, "--suspension/--no-suspension", help="pitch/roll from the suspension"),
+        brake: Optional[float] = typer.Option(None, "--brake",
+                                              help="braking rate in m/s^2 before stops and bends (default 2.5)"),
         sequence_id: str = typer.Option("00", "--sequence", help="KITTI sequence folder name"),
         workers: Optional[int] = typer.Option(None, "--workers", help="render processes (default: up to 2)"),
         quiet: bool = typer.Option(False, "--quiet", "-q", help="no progress bar"),
@@ -107,6 +110,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         from tqdm import tqdm
 
         from model.synthetic import make_scenario
+        from model.synthetic.motion import MotionConfig
         from model.synthetic.writers import FORMATS, write_scenario
 
         try:
@@ -118,7 +122,11 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 raise InputError("--flow is written only with --format kitti", code="bad_option")
             if workers is not None and workers < 1:
                 raise InputError(f"--workers must be >= 1, got {workers}", code="bad_option")
-            scenario = make_scenario(preset, frames, seed, parse_size(size), stops, lighting, noise, suspension)
+            if brake is not None and not brake > 0:
+                raise InputError(f"--brake must be > 0 m/s^2, got {brake}", code="bad_option")
+            motion = None if brake is None else replace(MotionConfig(), brake_mps2=brake)
+            scenario = make_scenario(preset, frames, seed, parse_size(size), stops, lighting, noise, suspension,
+                                     motion=motion)
         except InputError as exc:
             _fail(str(exc))
         n_workers = workers if workers is not None else _default_workers(frames)
