@@ -12,9 +12,10 @@ For each it reports the drift during the stop (:func:`model.stop_metrics.stop_dr
 translation error on the frames that move (:func:`model.stop_metrics.moving_step_error`, metres), and for the
 two holds that error minus the no-hold one (``moving_cost_m``: what the hold costs where the car moves).
 
-    python scripts/gentle_stops.py --brake 1.0 --seeds 21-26 [--checkpoint default] [--json OUT]
+    python scripts/gentle_stops.py --brake 1.0 --seeds 21-26 [--size 188x620] [--checkpoint default] [--json OUT]
 
-About 20 s per drive on 2 CPU cores (90 frames at 188x620, rendered three times). The README's stationary
+About 20 s per drive on 2 CPU cores (90 frames at 188x620, rendered three times; about 4 times that at the
+full 376x1241). The README's stationary
 section quotes its output for ``--brake 1.5`` and ``--brake 1.0``; the numbers need the renderer's ground truth.
 """
 
@@ -28,6 +29,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
+from model.camera import parse_image_size
 from model.inference import LearnedEstimator
 from model.stationary import StationaryConfig
 from model.stop_metrics import moving_step_error, stop_drift_m
@@ -43,9 +45,11 @@ def parse_seeds(text: str) -> list[int]:
     return [int(v) for v in text.split(",")]
 
 
-def score_drive(checkpoint: Path, seed: int, brake_mps2: float, frames: int, stop: str) -> dict:
-    """One drive (kitti-like, 188x620, ``stop`` as ``START:DURATION`` seconds) scored three ways."""
-    scenario = make_scenario("kitti-like", frames, seed, (188, 620), stop,
+def score_drive(checkpoint: Path, seed: int, brake_mps2: float, frames: int, stop: str,
+                size: tuple[int, int] = (188, 620)) -> dict:
+    """One kitti-like drive (``size`` as ``(H, W)`` pixels, ``stop`` as ``START:DURATION`` seconds) scored three
+    ways."""
+    scenario = make_scenario("kitti-like", frames, seed, size, stop,
                              motion=replace(MotionConfig(), brake_mps2=brake_mps2))
     gt = scenario.ground_truth
     estimators = {
@@ -72,11 +76,13 @@ def main() -> None:
     parser.add_argument("--seeds", default="21-26", help="kitti-like seeds: FIRST-LAST or a comma list")
     parser.add_argument("--frames", type=int, default=90, help="frames per drive (10 Hz)")
     parser.add_argument("--stop", default="5.5:2", help="the stop, START:DURATION in seconds")
+    parser.add_argument("--size", default="188x620", help="HxW pixels (the full size is 376x1241)")
     parser.add_argument("--checkpoint", default="default", help="checkpoint path or 'default'")
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     args = parser.parse_args()
     checkpoint = default_checkpoint_resolver(args.checkpoint)
-    rows = [score_drive(checkpoint, seed, args.brake, args.frames, args.stop)
+    size = parse_image_size(args.size)
+    rows = [score_drive(checkpoint, seed, args.brake, args.frames, args.stop, size)
             for seed in tqdm(parse_seeds(args.seeds), desc=f"brake {args.brake} m/s^2", unit="drive")]
     for row in rows:
         cells = [f"seed {row['seed']}"]
@@ -88,7 +94,8 @@ def main() -> None:
         print(" | ".join(cells))
     if args.json is not None:
         args.json.write_text(json.dumps({"brake_mps2": args.brake, "frames": args.frames, "stop": args.stop,
-                                         "checkpoint": str(checkpoint), "drives": rows}, indent=2))
+                                         "size": list(size), "checkpoint": str(checkpoint), "drives": rows},
+                                        indent=2))
 
 
 if __name__ == "__main__":
