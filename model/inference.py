@@ -13,7 +13,8 @@ step keeps the network's rotation and its translation is zeroed. A "stationary" 
 own step is shorter than 5 mm (:func:`model.stationary.confirm_motion`): a slow last step before a stop
 barely moves the image, but the network sees it. Each verdict is read with its neighbours
 (:func:`model.stationary.settle_with_neighbours`): a lone "moving" inside a stop is held, and a "rotating"
-between moving ones, a slow step, is integrated as moving. So each pair is integrated once the next two frames have been read.
+between moving ones, a slow step, is integrated as moving. So each pair is integrated once the next two
+frames have been read.
 
 With ``refine`` (beyond the paper, off by default) each network step's length is refined by direct photometric
 alignment of the pair with DepthNet's depth of its second frame (:mod:`model.pose_refinement`, ``length``

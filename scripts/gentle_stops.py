@@ -1,8 +1,8 @@
 """The stationary hold on stops braked more gently than the rendered world's 2.5 m/s^2.
 
 Every stop the accuracy bench renders brakes at ``MotionConfig.brake_mps2 = 2.5`` (``tgvo synth``'s default;
-its ``--brake`` renders others), so every settling body swings by the same angle. This script renders short kitti-like drives with one stop at another
-braking rate and runs the learned estimator three ways on each:
+its ``--brake`` renders others), so every settling body swings by the same angle. This script renders short
+kitti-like drives with one stop at another braking rate and runs the learned estimator three ways on each:
 
 * ``hold``: as shipped;
 * ``hold_no_share_rule``: with ``StationaryConfig.min_translation_share`` off (the slow step into a stop);
