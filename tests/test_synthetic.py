@@ -390,8 +390,9 @@ def test_cli_synth_brake_sets_how_hard_the_car_slows_for_a_stop(tmp_path):
     default, gentle = decelerations([], tmp_path / "default"), decelerations(["--brake", "1.0"], tmp_path / "b1")
     assert 2.0 < default.max() <= 2.5 + 0.05
     assert 0.8 < gentle.max() <= 1.0 + 0.05
-    bad = CliRunner().invoke(build_app(), ["synth", "--out", str(tmp_path / "bad"), "--brake", "0"])
-    assert bad.exit_code == 2 and "--brake must be > 0" in bad.output
+    for rate in ("0", "-1", "inf", "nan"):
+        bad = CliRunner().invoke(build_app(), ["synth", "--out", str(tmp_path / "bad"), "--brake", rate])
+        assert bad.exit_code == 2 and "--brake must be a finite rate > 0" in bad.output, (rate, bad.output)
 
 
 def test_cli_synth_quiet_has_no_progress_bar(tmp_path):

@@ -122,8 +122,8 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 raise InputError("--flow is written only with --format kitti", code="bad_option")
             if workers is not None and workers < 1:
                 raise InputError(f"--workers must be >= 1, got {workers}", code="bad_option")
-            if brake is not None and not brake > 0:
-                raise InputError(f"--brake must be > 0 m/s^2, got {brake}", code="bad_option")
+            if brake is not None and not 0 < brake < float("inf"):
+                raise InputError(f"--brake must be a finite rate > 0 m/s^2, got {brake}", code="bad_option")
             motion = None if brake is None else replace(MotionConfig(), brake_mps2=brake)
             scenario = make_scenario(preset, frames, seed, parse_size(size), stops, lighting, noise, suspension,
                                      motion=motion)
