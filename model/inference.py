@@ -169,7 +169,6 @@ class LearnedEstimator:
         verdicts: list[CameraMotion] = []  # the detector's verdict on every pair queued so far
         integrated: list[CameraMotion] = []  # the verdicts integrated, for decided pairs
         previous_settled: CameraMotion | None = None  # the last decided pair's verdict read with its neighbours
-        previous_overruled_m: float | None = None  # its network step, metres, where confirm_motion overruled it
         depth_queue: list[tuple[int, torch.Tensor]] = []
         prev: torch.Tensor | None = None
         prev_mirrored: torch.Tensor | None = None
@@ -179,15 +178,18 @@ class LearnedEstimator:
 
         def decide(final: bool) -> None:
             """Integrate the predicted pairs whose next verdict is known (all of them when ``final``)."""
-            nonlocal previous_settled, previous_overruled_m
+            nonlocal previous_settled
             while predicted and (final or len(steps) + 2 < len(verdicts)):
                 pair, vector, T_net, seconds = predicted.pop(0)
                 k = len(steps)
                 settled = settle_with_neighbours(pair.motion, integrated[-2:], verdicts[k + 1:k + 3])
+                # confirm_motion overruled the last pair where its integrated verdict is not its settled one;
+                # an overruled step is integrated unchanged
+                overruled_m = float(np.linalg.norm(steps[-1][:3, 3])) \
+                    if integrated and integrated[-1] is not previous_settled else None
                 motion = confirm_motion(settled, T_net, previous_settled, identical=pair.identical,
-                                        config=self.stationary, previous_overruled_m=previous_overruled_m)
+                                        config=self.stationary, previous_overruled_m=overruled_m)
                 previous_settled = settled
-                previous_overruled_m = float(np.linalg.norm(T_net[:3, 3])) if motion is not settled else None
                 integrated.append(motion)
                 T = hold_step(T_net, motion)
                 steps.append(T)

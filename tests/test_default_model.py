@@ -4,7 +4,6 @@ the stationary hold keeps it still at stops and holds no frame where the car mov
 from __future__ import annotations
 
 import json
-from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -128,7 +127,7 @@ def test_a_gentle_creep_to_a_stop_is_integrated():
     seed 24). The network's step overrules the first; the second follows an overruled one with a shorter step
     and is checked too (model.stationary.confirm_motion), so neither is held."""
     drive = make_sequence("kitti-like", 90, seed=24, size=(188, 620), stops="5.5:2",
-                          motion=replace(MotionConfig(), brake_mps2=1.0))
+                          motion=MotionConfig(brake_mps2=1.0))
     gt = drive.ground_truth
     true_steps = np.r_[0.0, np.linalg.norm(gt.relative_motions()[:, :3, 3], axis=1)]
     held = LearnedEstimator(DEFAULT_CHECKPOINT, device="cpu").estimate(drive)

@@ -18,7 +18,6 @@ import os
 import platform
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Optional
 
@@ -124,7 +123,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 raise InputError(f"--workers must be >= 1, got {workers}", code="bad_option")
             if brake is not None and not 0 < brake < float("inf"):
                 raise InputError(f"--brake must be a finite rate > 0 m/s^2, got {brake}", code="bad_option")
-            motion = None if brake is None else replace(MotionConfig(), brake_mps2=brake)
+            motion = None if brake is None else MotionConfig(brake_mps2=brake)
             scenario = make_scenario(preset, frames, seed, parse_size(size), stops, lighting, noise, suspension,
                                      motion=motion)
         except InputError as exc:
