@@ -8,6 +8,8 @@
   ours is the mean width-normalised disparity (an L1 pull towards far depth where the photometric terms
   are silent, e.g. occluded or textureless pixels).
 * :func:`pose_consistency` -- ``L_pc = sum_N ||T' - T||_1`` between TAPE's and F2FPE's pose vectors.
+* :func:`gated_pose_consistency` -- not in the paper: ``L_pc`` with, per pair, the estimator whose pose
+  explains the images better as the teacher.
 * :func:`flow_consistency` -- not in the paper: the distance between the rigid flow of (depth, pose) and the
   measured flow (``LossConfig.rigid_flow``, off by default).
 * :func:`log_disparity_l1` -- not in the paper: the relative distance of a disparity to a stereo hint
@@ -52,11 +54,13 @@ def photometric_error(synthesised: torch.Tensor, target: torch.Tensor, alpha: fl
     return (alpha * structure + (1.0 - alpha) * appearance).mean(dim=1, keepdim=True)
 
 
-def masked_mean(values: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-    """Mean of ``values (B,1,H,W)`` over pixels where ``mask (B,1,H,W)`` is 1 (all pixels when None)."""
+def masked_mean(values: torch.Tensor, mask: torch.Tensor | None = None, per_item: bool = False) -> torch.Tensor:
+    """Mean of ``values (B,1,H,W)`` over pixels where ``mask (B,1,H,W)`` is 1 (all pixels when None): a
+    scalar, or with ``per_item`` one mean per batch item ``(B,)``."""
+    dims = (1, 2, 3) if per_item else tuple(range(values.dim()))
     if mask is None:
-        return values.mean()
-    return (values * mask).sum() / mask.sum().clamp_min(1.0)
+        return values.mean(dim=dims)
+    return (values * mask).sum(dim=dims) / mask.sum(dim=dims).clamp_min(1.0)
 
 
 def left_right_consistency(disp_left: torch.Tensor, disp_right: torch.Tensor) -> torch.Tensor:
@@ -102,6 +106,19 @@ def pose_consistency(poses_tape: torch.Tensor, poses_pair: torch.Tensor, reducti
     elif reduction != "sum":
         raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
     return per_window.mean()
+
+
+def gated_pose_consistency(poses_tape: torch.Tensor, poses_pair: torch.Tensor, tape_better: torch.Tensor,
+                           reduction: str = "sum") -> torch.Tensor:
+    """:func:`pose_consistency` with a teacher per pair (beyond the paper): where ``tape_better (B,N)`` is
+    True, F2FPE's pose is pulled towards TAPE's and TAPE's side carries no gradient; elsewhere TAPE's pose is
+    pulled towards F2FPE's. The value equals the ungated term's; only the gradients differ."""
+    if tape_better.shape != poses_tape.shape[:2]:
+        raise ValueError(f"tape_better must be (B,N) = {tuple(poses_tape.shape[:2])}, got {tuple(tape_better.shape)}")
+    better = tape_better.unsqueeze(-1)
+    tape_side = torch.where(better, poses_tape.detach(), poses_tape)
+    pair_side = torch.where(better, poses_pair, poses_pair.detach())
+    return pose_consistency(tape_side, pair_side, reduction)
 
 
 def flow_consistency(rigid: torch.Tensor, measured: torch.Tensor, valid: torch.Tensor,

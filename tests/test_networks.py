@@ -341,6 +341,32 @@ def test_tape_detach_inputs_keeps_tapes_terms_out_of_the_depth_net_and_the_ffg()
     assert any(name.startswith("tape.") for name in detached)  # TAPE itself still learns
 
 
+def test_gated_pose_consistency_keeps_the_value_and_changes_who_learns_from_it():
+    cfg = tiny_model_config(tape=True)
+    batch = _window_batch(cfg)
+    torch.manual_seed(0)
+    net = VOFramework(cfg).train()
+    loss_cfg = preset("cpu").loss.model_copy(update={"pose_consistency": 10.0})
+    gated_cfg = loss_cfg.model_copy(update={"pose_consistency_gated": True})
+
+    def terms_and_gradients(c):  # the same dropout masks for both
+        torch.manual_seed(1)
+        net.zero_grad(set_to_none=True)
+        out = framework_losses(net, batch, c, "full")
+        out.total.backward()
+        return out.terms, {name: p.grad.clone() for name, p in net.named_parameters() if p.grad is not None}
+
+    (mutual, mutual_grads), (gated, gated_grads) = terms_and_gradients(loss_cfg), terms_and_gradients(gated_cfg)
+    assert gated["pose_consistency"] == pytest.approx(mutual["pose_consistency"])
+    assert gated["total"] == pytest.approx(mutual["total"])
+    assert 0.0 <= gated["tape_teaches_share"] <= 1.0 and "tape_teaches_share" not in mutual
+    changed = [name for name in gated_grads if not torch.allclose(gated_grads[name], mutual_grads[name])]
+    # F2FPE's pose path loses its pull where TAPE is not the teacher, TAPE its pull where it is
+    share = gated["tape_teaches_share"]
+    assert (share < 1.0) == any(name.startswith("pose_net.pose_estimator.") for name in changed)
+    assert (share > 0.0) == any(name.startswith("tape.") for name in changed)
+
+
 def test_depth_stage_trains_only_the_depth_net():
     cfg = tiny_model_config()
     net = VOFramework(cfg).train()

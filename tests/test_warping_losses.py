@@ -7,10 +7,10 @@ import pytest
 import torch
 
 from model.geometry import se3_inverse
-from model.losses import (disparity_regularisation, edge_aware_smoothness, flow_consistency, left_right_consistency,
-                          masked_mean, photometric_error, pose_consistency, ssim)
+from model.losses import (disparity_regularisation, edge_aware_smoothness, flow_consistency, gated_pose_consistency,
+                          left_right_consistency, masked_mean, photometric_error, pose_consistency, ssim)
 from model.training.config import LossConfig
-from model.training.objective import image_pyramid, stereo_terms
+from model.training.objective import first_pose_explains_better, image_pyramid, stereo_terms
 from model.warping import (backproject, project, resize_flow, rigid_flow, scale_intrinsics, warp_by_disparity,
                            warp_by_flow, warp_by_flow_masked, warp_by_pose)
 from tests import plane_scene as ps
@@ -225,6 +225,29 @@ def test_smoothness_regularisation_and_pose_consistency_terms():
     b[0, 1, 5] = 0.6  # one pose of one window is 0.6 m off
     b[1, :, 0] = 0.01  # every pose of the other window is 0.01 rad off
     assert float(pose_consistency(a, b)) == pytest.approx((0.6 + 0.03) / 2)
+
+
+def test_gated_pose_consistency_pulls_only_the_pose_that_explains_the_pair_worse():
+    tape = torch.tensor([[[0.0, 0.0, 0.0, 0.0, 0.0, 1.0], [0.01, 0.0, 0.0, 0.0, 0.0, 0.8]]], requires_grad=True)
+    pair = torch.tensor([[[0.0, 0.0, 0.0, 0.1, 0.0, 0.9], [0.0, 0.0, 0.0, 0.0, 0.0, 1.0]]], requires_grad=True)
+    tape_better = torch.tensor([[True, False]])
+    gated = gated_pose_consistency(tape, pair, tape_better, "mean")
+    assert float(gated.detach()) == pytest.approx(float(pose_consistency(tape, pair, "mean").detach()))
+    gated.backward()
+    assert float(tape.grad[0, 0].abs().sum()) == 0.0 and float(pair.grad[0, 0].abs().sum()) > 0.0  # TAPE teaches
+    assert float(pair.grad[0, 1].abs().sum()) == 0.0 and float(tape.grad[0, 1].abs().sum()) > 0.0  # F2FPE teaches
+    with pytest.raises(ValueError, match="tape_better"):
+        gated_pose_consistency(tape, pair, torch.tensor([True, False]))
+
+
+def test_the_pose_that_explains_the_pair_better_is_the_true_one():
+    wrong = T_0_1 @ ps.pose(tx=0.1)  # 10 cm sideways
+    as_batch = lambda *poses: torch.from_numpy(np.stack(poses)).float()  # noqa: E731
+    disp = torch.from_numpy(CALIB.disparity_from_depth(D1) / CALIB.width).float()[None, None].repeat(2, 1, 1, 1)
+    better = first_pose_explains_better(_t(I0).repeat(2, 1, 1, 1), _t(I1).repeat(2, 1, 1, 1), disp,
+                                        as_batch(T_0_1, wrong), as_batch(wrong, T_0_1), K.repeat(2, 1, 1),
+                                        torch.full((2,), CALIB.baseline_m), LossConfig())
+    assert better.tolist() == [True, False]
 
 
 def test_stereo_terms_small_for_true_depth_large_for_wrong_depth():

@@ -168,6 +168,12 @@ class LossConfig(_Config):
             (+0.002 with exact depth), the pitch bias that default learned. With 1.5 px (67 m at 96x320), +0.005
             (``python scripts/photometric_pitch_probe.py --checkpoint default --seed 1 --far-disparity-px 1.5`` at
             that commit). The ``cpu`` preset uses 1.5 px.
+        pose_consistency_gated: ``l_pc`` picks a teacher per pair (beyond the paper, which pulls both poses
+            towards each other): whichever of TAPE's and F2FPE's forward poses synthesises frame t+1 from frame
+            t with the lower mean photometric error (scale 0, over the pixels both keep in view) carries no
+            gradient, and only the other is pulled (:func:`model.losses.gated_pose_consistency`). A TAPE that
+            is still worse than F2FPE then cannot pull F2FPE towards its errors. The training log's
+            ``tape_teaches_share`` is the share of pairs where TAPE is the teacher. Off by default.
         tape_detach_inputs: TAPE's DF-Groups (DepthNet's disparities and the final flow) and the depth of its
             pose synthesis carry no gradient, so TAPE's terms (``L_pc``, its synthesis, its rigid-flow term)
             train TAPE and, through ``L_pc``, F2FPE's pose (its encoder and pose estimator), but never DepthNet
@@ -218,6 +224,7 @@ class LossConfig(_Config):
     regularisation: float = 0.02
     pose_consistency: float | None = None
     pose_consistency_reduction: Literal["sum", "mean"] = "mean"
+    pose_consistency_gated: bool = False
     num_scales: int = 4
     backward_pairs: bool = True
     tape_synthesis: bool = True

@@ -12,8 +12,9 @@ For a window of ``n`` frames (``N = n - 1`` pairs) and a batch of ``B`` windows:
   synthesis); its final flow ``F_{a->b}`` synthesises frame ``a`` from frame ``b`` (**flow** synthesis).
   A trainable IFG (PWC-Net) gets the flow synthesis on its own flow too.
 * TAPE reads the window's DF-Groups (left inverse depth of t and t+1, forward flow) and predicts the
-  window's forward poses; ``L_pc`` ties them to the pair network's, and (``tape_synthesis``) they also
-  synthesise frame t+1 from frame t.
+  window's forward poses; ``L_pc`` ties them to the pair network's (``pose_consistency_gated``, beyond the
+  paper: per pair, only the estimator whose pose explains the images worse is pulled), and
+  (``tape_synthesis``) they also synthesise frame t+1 from frame t.
 * Beyond the paper, off unless ``rigid_flow > 0``: the rigid flow of each pair's pose and its first frame's
   depth is pulled towards the IFG's flow (:func:`model.losses.flow_consistency`); with ``rigid_flow_tape``
   TAPE's poses get the same term.
@@ -30,7 +31,8 @@ import torch
 import torch.nn.functional as F
 
 from model.geometry_torch import pose_vector_to_matrix, rotation_angle, se3_inverse
-from model.losses import (disparity_regularisation, edge_aware_smoothness, flow_consistency, left_right_consistency,
+from model.losses import (disparity_regularisation, edge_aware_smoothness, flow_consistency, gated_pose_consistency,
+                          left_right_consistency,
                           log_disparity_l1, masked_mean, photometric_error, pose_consistency)
 from model.networks.depth_net import disparity_to_depth
 from model.networks.framework import VOFramework, flow_scale_px
@@ -151,6 +153,27 @@ def _pose_synthesis(sources: list[torch.Tensor], targets: list[torch.Tensor], ta
             mask = used[s].to(valid.dtype) if mask is None else mask * used[s].to(valid.dtype)
         total = total + synthesis_error(synthesised, target, source, cfg, mask)
     return total / len(target_disps)
+
+
+def first_pose_explains_better(source: torch.Tensor, target: torch.Tensor, target_disp: torch.Tensor,
+                                T_first: torch.Tensor, T_second: torch.Tensor, K: torch.Tensor,
+                                baseline_m: torch.Tensor, cfg: LossConfig,
+                                used: torch.Tensor | None = None) -> torch.Tensor:
+    """Per pair, whether pose ``T_first`` synthesises ``target`` from ``source`` with a lower mean photometric
+    error than ``T_second`` (``(P,)`` bool, no gradient).
+
+    ``source``/``target`` ``(P,3,H,W)`` scale-0 images, ``target_disp (P,1,H,W)`` the target's left
+    disparity, both poses ``T_source_target (P,4,4)``, ``K (P,3,3)``, ``baseline_m (P,)``; both errors are
+    taken over the same pixels: those both syntheses keep in view and ``used (P,1,H,W)`` (None: all).
+    """
+    with torch.no_grad():
+        depth = _warp_depth(target_disp.detach(), K[:, 0, 0], baseline_m, _far_disparity(cfg, source.shape[-1]))
+        errors, mask = [], None if used is None else used.float()
+        for T in (T_first, T_second):
+            synthesised, valid = warp_by_pose(source, depth, T.detach(), K)
+            errors.append(photometric_error(synthesised, target, cfg.alpha))
+            mask = valid.float() if mask is None else mask * valid.float()
+        return masked_mean(errors[0], mask, per_item=True) < masked_mean(errors[1], mask, per_item=True)
 
 
 def _flow_synthesis(flows: list[torch.Tensor], img0: list[torch.Tensor], img1: list[torch.Tensor],
@@ -378,7 +401,17 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
             if cfg.tape_detach_inputs:
                 groups = groups.detach()
             tape_poses = net.tape(groups).float()
-            terms["pose_consistency"] = pose_consistency(tape_poses, poses.float(), cfg.pose_consistency_reduction)
+            if cfg.pose_consistency_gated:
+                tape_better = first_pose_explains_better(
+                    pyr0[0][:fwd], pyr1[0][:fwd], target_disps[0][:fwd],
+                    pose_vector_to_matrix(tape_poses.flatten(0, 1)), T_fwd, K_pairs[:fwd], base_pairs[:fwd], cfg,
+                    None if pose_used is None else pose_used[0][:fwd]).reshape(b, pairs)
+                terms["pose_consistency"] = gated_pose_consistency(tape_poses, poses.float(), tape_better,
+                                                                   cfg.pose_consistency_reduction)
+                terms["tape_teaches_share"] = tape_better.float().mean()
+            else:
+                terms["pose_consistency"] = pose_consistency(tape_poses, poses.float(),
+                                                             cfg.pose_consistency_reduction)
             weight = pc_factor * cfg.pose_consistency_weight(net.config.ablation)
             total = total + weight * terms["pose_consistency"]
             if cfg.rigid_flow > 0.0 and cfg.rigid_flow_tape and out.initial_flow is not None:

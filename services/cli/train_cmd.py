@@ -68,6 +68,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             None, "--far-disparity-px",
             help="pixels with a smaller DepthNet disparity move by the rotation alone in the pose terms "
                  "(0 turns it off; default: the preset's, 1.5 for cpu)"),
+        pose_consistency_gated: Optional[bool] = typer.Option(
+            None, "--l-pc-gated/--l-pc-mutual",
+            help="per pair, only the pose (TAPE's or F2FPE's) that explains the images worse is pulled by "
+                 "l_pc (default: the preset's, mutual)"),
         tape_detach_inputs: Optional[bool] = typer.Option(
             None, "--tape-detach-inputs/--tape-trains-inputs",
             help="TAPE's DF-Groups carry no gradient into DepthNet and F2FPE (default: the preset's)"),
@@ -143,6 +147,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             cfg = _with_options(cfg, "loss", pose_consistency=pose_consistency, rigid_flow=rigid_flow,
                                 rigid_flow_max_px=rigid_flow_max_px, pose_in_view_only=pose_in_view_only,
                                 far_disparity_px=far_disparity_px, tape_detach_inputs=tape_detach_inputs,
+                                pose_consistency_gated=pose_consistency_gated,
                                 pose_depth_detached=pose_depth_detached, stereo_hints=stereo_hints,
                                 pose_depth_from_hints=pose_depth_from_hints,
                                 pose_hinted_pixels_only=pose_hinted_pixels_only, pose_hints=pose_hints,
