@@ -32,8 +32,7 @@ import torch.nn.functional as F
 
 from model.geometry_torch import pose_vector_to_matrix, rotation_angle, se3_inverse
 from model.losses import (disparity_regularisation, edge_aware_smoothness, flow_consistency, gated_pose_consistency,
-                          left_right_consistency,
-                          log_disparity_l1, masked_mean, photometric_error, pose_consistency)
+                          left_right_consistency, log_disparity_l1, masked_mean, photometric_error, pose_consistency)
 from model.networks.depth_net import disparity_to_depth
 from model.networks.framework import VOFramework, flow_scale_px
 from model.networks.tape import make_df_groups
@@ -401,10 +400,11 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
             if cfg.tape_detach_inputs:
                 groups = groups.detach()
             tape_poses = net.tape(groups).float()
+            T_tape = pose_vector_to_matrix(tape_poses.flatten(0, 1))
             if cfg.pose_consistency_gated:
                 tape_better = first_pose_explains_better(
                     pyr0[0][:fwd], pyr1[0][:fwd], target_disps[0][:fwd],
-                    pose_vector_to_matrix(tape_poses.flatten(0, 1)), T_fwd, K_pairs[:fwd], base_pairs[:fwd], cfg,
+                    T_tape, T_fwd, K_pairs[:fwd], base_pairs[:fwd], cfg,
                     None if pose_used is None else pose_used[0][:fwd]).reshape(b, pairs)
                 terms["pose_consistency"] = gated_pose_consistency(tape_poses, poses.float(), tape_better,
                                                                    cfg.pose_consistency_reduction)
@@ -421,7 +421,6 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
                                                             None if first_used is None else first_used[:fwd])
                 total = total + cfg.rigid_flow * terms["tape_rigid_flow"]
             if cfg.tape_synthesis:
-                T_tape = pose_vector_to_matrix(tape_poses.flatten(0, 1))
                 tape_disps = [t[:fwd].detach() if cfg.tape_detach_inputs else t[:fwd] for t in target_disps]
                 terms["tape_pose"] = _pose_synthesis([p[:fwd] for p in pyr0], [p[:fwd] for p in pyr1],
                                                      tape_disps, T_tape, K_pairs[:fwd], base_pairs[:fwd], cfg,
