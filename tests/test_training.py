@@ -17,11 +17,12 @@ from model.errors import InputError
 from model.geometry import make_transform, matrix_to_pose_vector
 from model.inference import LearnedEstimator
 from model.losses import masked_mean, photometric_error
+from model.networks.framework import VOFramework
 from model.synthetic import make_sequence
 from model.training.config import DataConfig, IFGConfig, ModelConfig, OptimConfig, TrainConfig, preset
 from model.training.data import FrameStore, WindowSampler, mirror_window, open_training_sequences, shift_window
 from model.training.schedule import StagedSchedule
-from model.training.trainer import AVERAGE_NAME, CHECKPOINT_NAME, CONFIG_NAME, LOG_NAME, Trainer
+from model.training.trainer import AVERAGE_NAME, CHECKPOINT_NAME, CONFIG_NAME, LOG_NAME, Trainer, clip_gradients
 from model.warping import warp_by_disparity, warp_by_pose
 from services.cli import build_app
 from tests import plane_scene as ps
@@ -312,6 +313,36 @@ def test_the_weight_average_is_saved_beside_the_iterate_and_survives_a_resume(tm
         Trainer(cfg, [seq], tmp_path / "plain", device="cpu").run(resume=tmp_path / "plain" / "asks.ckpt")
 
 
+def test_gradients_are_clipped_together_or_per_network():
+    net = VOFramework(tiny_model_config(64, 160))
+    assert {name for name, _ in net.named_children()} == {"depth_net", "pose_net", "tape"}
+
+    def set_gradients() -> None:  # DepthNet's gradient has norm 1, the pair network's 30, TAPE's 40
+        for network, norm in ((net.depth_net, 1.0), (net.pose_net, 30.0), (net.tape, 40.0)):
+            params = list(network.parameters())
+            for p in params:
+                p.grad = torch.full_like(p, norm / sum(q.numel() for q in params) ** 0.5)
+
+    def norm_of(network) -> float:
+        return float(torch.linalg.vector_norm(torch.cat([p.grad.flatten() for p in network.parameters()])))
+
+    params = list(net.parameters())
+    set_gradients()
+    assert clip_gradients(net, params, 10.0, per_network=False) == [pytest.approx((1 + 30**2 + 40**2) ** 0.5, rel=1e-3)]
+    scale = 10.0 / (1 + 30**2 + 40**2) ** 0.5  # all three shrink by the same factor
+    assert [norm_of(n) for n in (net.depth_net, net.pose_net, net.tape)] == pytest.approx(
+        [scale, 30 * scale, 40 * scale], rel=1e-3)
+    set_gradients()
+    assert clip_gradients(net, params, 10.0, per_network=True) == pytest.approx([1.0, 30.0, 40.0], rel=1e-3)
+    # each network is capped on its own: DepthNet's small gradient is left as it was
+    assert [norm_of(n) for n in (net.depth_net, net.pose_net, net.tape)] == pytest.approx([1.0, 10.0, 10.0],
+                                                                                          rel=1e-3)
+    # only the parameters being trained are clipped, and a network with none of them is left out
+    set_gradients()
+    assert clip_gradients(net, list(net.pose_net.parameters()), 10.0, per_network=True) == pytest.approx([30.0], rel=1e-3)
+    assert (norm_of(net.pose_net), norm_of(net.tape)) == pytest.approx((10.0, 40.0), rel=1e-3)
+
+
 def test_train_cli_on_a_folder_sequence(tmp_path):
     from model.data.folder import write_folder_sequence
 
@@ -321,7 +352,8 @@ def test_train_cli_on_a_folder_sequence(tmp_path):
     result = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--steps", "1",
                                          "--out", str(out), "--seed", "3", "--ablation", "baseline+ifg",
                                          "--l-rigid", "0.3", "--rigid-max-px", "12", "--pose-all-pixels",
-                                         "--size", "64x160", "--dis-passes", "1", "--far-disparity-px", "0", "-q"])
+                                         "--size", "64x160", "--dis-passes", "1", "--far-disparity-px", "0",
+                                         "--clip-per-network", "-q"])
     assert result.exit_code == 0, result.output
     assert (out / "last.ckpt").is_file() and (out / "config.json").is_file()
     config = TrainConfig.from_json((out / "config.json").read_text())
@@ -330,6 +362,7 @@ def test_train_cli_on_a_folder_sequence(tmp_path):
     assert (config.loss.rigid_flow, config.loss.rigid_flow_max_px, config.loss.pose_in_view_only) == (0.3, 12.0, False)
     assert (config.model.height, config.model.width, config.model.ifg.dis_passes) == (64, 160, 1)
     assert config.loss.far_disparity_px is None and preset("cpu").loss.far_disparity_px == 1.5
+    assert config.optim.grad_clip_per_network and not preset("cpu").optim.grad_clip_per_network
     not_positive = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data),
                                                "--far-disparity-px", "-1", "--out", str(tmp_path / "far"), "-q"])
     assert not_positive.exit_code == 2 and "far_disparity_px" in not_positive.output, not_positive.output

@@ -63,16 +63,32 @@ def seed_everything(seed: int) -> None:
 def optimisation_step(net: VOFramework, batch, config: TrainConfig, stage: str, pc_factor: float,
                       optimizer: torch.optim.Optimizer, params: list[torch.nn.Parameter], use_amp: bool):
     """One optimiser step on ``batch``: the losses of ``stage`` (bf16 autocast when ``use_amp``), backward,
-    gradient clipping at ``config.optim.grad_clip``, update. Returns the :class:`ObjectiveOutput`."""
+    gradient clipping at ``config.optim.grad_clip`` (:func:`clip_gradients`), update. Returns the :class:`ObjectiveOutput`."""
     device_type = batch.left.device.type
     with torch.autocast(device_type=device_type, dtype=torch.bfloat16, enabled=use_amp):
         out = framework_losses(net, batch, config.loss, stage, pc_factor)
     optimizer.zero_grad(set_to_none=True)
     out.total.backward()
     if config.optim.grad_clip:
-        torch.nn.utils.clip_grad_norm_(params, config.optim.grad_clip)
+        clip_gradients(net, params, config.optim.grad_clip, config.optim.grad_clip_per_network)
     optimizer.step()
     return out
+
+
+def clip_gradients(net: VOFramework, params: list[torch.nn.Parameter], max_norm: float,
+                   per_network: bool) -> list[float]:
+    """Scale the gradients of ``params`` so that their L2 norm is at most ``max_norm``: of all of them
+    together, or (``per_network``) of each top-level network of ``net`` on its own. Returns the norms
+    before clipping (one, or one per network that has parameters in ``params``)."""
+    if not per_network:
+        return [float(torch.nn.utils.clip_grad_norm_(params, max_norm))]
+    wanted = {id(p) for p in params}
+    norms = []
+    for network in net.children():
+        group = [p for p in network.parameters() if id(p) in wanted]
+        if group:
+            norms.append(float(torch.nn.utils.clip_grad_norm_(group, max_norm)))
+    return norms
 
 
 @dataclass

@@ -106,6 +106,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         shift_px: Optional[int] = typer.Option(
             None, "--shift-px", min=0,
             help="shift every window by a random whole number of pixels up to this (default: the preset's, 0)"),
+        grad_clip_per_network: Optional[bool] = typer.Option(
+            None, "--clip-per-network/--clip-together",
+            help="cap each network's gradient norm on its own, not all of them together (beyond the paper; "
+                 "default: the preset's, together)"),
         depth_only: bool = typer.Option(False, "--depth-only",
                                         help="train DepthNet alone, on the stereo terms, for every step"),
         depth_width: Optional[int] = typer.Option(
@@ -153,6 +157,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                                 pose_hinted_pixels_only=pose_hinted_pixels_only, pose_hints=pose_hints,
                                 pose_hint_rotation_m_per_rad=pose_hint_rotation_m_per_rad)
             cfg = _with_options(cfg, "data", mirror_keeps_cx=mirror_keeps_cx, shift_px=shift_px)
+            cfg = _with_options(cfg, "optim", grad_clip_per_network=grad_clip_per_network)
             if seed is not None:
                 cfg = cfg.model_copy(update={"seed": seed})
             if weight_average is not None:
