@@ -259,6 +259,9 @@ def test_trainer_logs_checkpoints_and_resumes(tmp_path):
     assert [r["step"] for r in log] == [1, 2, 3] and log[0]["stage"] == "depth" and log[-1]["stage"] == "full"
     assert {"total", "stereo", "pose", "flow", "pose_consistency", "tape_pose", "lr",
             "translation_error_m", "rotation_error_deg"} <= set(log[-1])
+    # each network's gradient norm before clipping; in stage depth only DepthNet has a gradient
+    assert all(log[-1][f"grad_norm_{name}"] > 0.0 for name in ("depth_net", "pose_net", "tape"))
+    assert log[0]["grad_norm_depth_net"] > 0.0 and "grad_norm_pose_net" not in log[0]
     payload = read_checkpoint(result.checkpoint)
     assert payload["step"] == 3 and payload["optimizer"]["state"] and payload["rng"]["numpy_sampler"]
     # resuming continues the step count, the log and the optimiser state
@@ -315,32 +318,34 @@ def test_the_weight_average_is_saved_beside_the_iterate_and_survives_a_resume(tm
 
 def test_gradients_are_clipped_together_or_per_network():
     net = VOFramework(tiny_model_config(64, 160))
-    assert {name for name, _ in net.named_children()} == {"depth_net", "pose_net", "tape"}
+    names = ("depth_net", "pose_net", "tape")
+    assert {name for name, _ in net.named_children()} == set(names)
+    before = dict(zip(names, (1.0, 30.0, 40.0)))
 
-    def set_gradients() -> None:  # DepthNet's gradient has norm 1, the pair network's 30, TAPE's 40
-        for network, norm in ((net.depth_net, 1.0), (net.pose_net, 30.0), (net.tape, 40.0)):
-            params = list(network.parameters())
+    def set_gradients() -> None:  # each network's gradient has the norm in ``before``
+        for name, norm in before.items():
+            params = list(getattr(net, name).parameters())
             for p in params:
                 p.grad = torch.full_like(p, norm / sum(q.numel() for q in params) ** 0.5)
 
-    def norm_of(network) -> float:
-        return float(torch.linalg.vector_norm(torch.cat([p.grad.flatten() for p in network.parameters()])))
+    def norms_now() -> list[float]:
+        return [float(torch.linalg.vector_norm(torch.cat([p.grad.flatten() for p in getattr(net, name).parameters()])))
+                for name in names]
 
     params = list(net.parameters())
     set_gradients()
-    assert clip_gradients(net, params, 10.0, per_network=False) == [pytest.approx((1 + 30**2 + 40**2) ** 0.5, rel=1e-3)]
-    scale = 10.0 / (1 + 30**2 + 40**2) ** 0.5  # all three shrink by the same factor
-    assert [norm_of(n) for n in (net.depth_net, net.pose_net, net.tape)] == pytest.approx(
-        [scale, 30 * scale, 40 * scale], rel=1e-3)
+    assert clip_gradients(net, params, 10.0, per_network=False) == pytest.approx(before, rel=1e-3)
+    scale = 10.0 / (1 + 30**2 + 40**2) ** 0.5  # together, all three shrink by the same factor
+    assert norms_now() == pytest.approx([scale, 30 * scale, 40 * scale], rel=1e-3)
     set_gradients()
-    assert clip_gradients(net, params, 10.0, per_network=True) == pytest.approx([1.0, 30.0, 40.0], rel=1e-3)
+    assert clip_gradients(net, params, 10.0, per_network=True) == pytest.approx(before, rel=1e-3)
     # each network is capped on its own: DepthNet's small gradient is left as it was
-    assert [norm_of(n) for n in (net.depth_net, net.pose_net, net.tape)] == pytest.approx([1.0, 10.0, 10.0],
-                                                                                          rel=1e-3)
+    assert norms_now() == pytest.approx([1.0, 10.0, 10.0], rel=1e-3)
     # only the parameters being trained are clipped, and a network with none of them is left out
     set_gradients()
-    assert clip_gradients(net, list(net.pose_net.parameters()), 10.0, per_network=True) == pytest.approx([30.0], rel=1e-3)
-    assert (norm_of(net.pose_net), norm_of(net.tape)) == pytest.approx((10.0, 40.0), rel=1e-3)
+    assert clip_gradients(net, list(net.pose_net.parameters()), 10.0, per_network=True) == pytest.approx(
+        {"pose_net": 30.0}, rel=1e-3)
+    assert norms_now()[1:] == pytest.approx([10.0, 40.0], rel=1e-3)
 
 
 def test_train_cli_on_a_folder_sequence(tmp_path):

@@ -260,8 +260,8 @@ class OptimConfig(_Config):
     ``grad_clip`` caps the gradient's L2 norm before each step (``None``: no cap). With
     ``grad_clip_per_network`` (beyond the paper; off by default) each network of the framework (DepthNet, the
     pair network, TAPE) is capped on its own, so that one network's large gradient does not shrink the
-    others' steps. In the ``cpu`` preset TAPE's gradient alone is about as large as F2FPE's, and capping them
-    together clips 37 % of the first 150 full steps where F2FPE's and DepthNet's alone would clip 15 %.
+    others' steps. The training log has each network's norm before clipping (``grad_norm_depth_net``,
+    ``grad_norm_pose_net``, ``grad_norm_tape``).
     """
 
     lr: float = 2e-4

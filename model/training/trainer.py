@@ -63,32 +63,40 @@ def seed_everything(seed: int) -> None:
 def optimisation_step(net: VOFramework, batch, config: TrainConfig, stage: str, pc_factor: float,
                       optimizer: torch.optim.Optimizer, params: list[torch.nn.Parameter], use_amp: bool):
     """One optimiser step on ``batch``: the losses of ``stage`` (bf16 autocast when ``use_amp``), backward,
-    gradient clipping at ``config.optim.grad_clip`` (:func:`clip_gradients`), update. Returns the :class:`ObjectiveOutput`."""
+    gradient clipping at ``config.optim.grad_clip`` (:func:`clip_gradients`), update. Returns the
+    :class:`ObjectiveOutput`, its terms with each network's gradient norm before clipping
+    (``grad_norm_depth_net`` ...)."""
     device_type = batch.left.device.type
     with torch.autocast(device_type=device_type, dtype=torch.bfloat16, enabled=use_amp):
         out = framework_losses(net, batch, config.loss, stage, pc_factor)
     optimizer.zero_grad(set_to_none=True)
     out.total.backward()
     if config.optim.grad_clip:
-        clip_gradients(net, params, config.optim.grad_clip, config.optim.grad_clip_per_network)
+        norms = clip_gradients(net, params, config.optim.grad_clip, config.optim.grad_clip_per_network)
+        out.terms.update({f"grad_norm_{name}": norm for name, norm in norms.items()})
     optimizer.step()
     return out
 
 
 def clip_gradients(net: VOFramework, params: list[torch.nn.Parameter], max_norm: float,
-                   per_network: bool) -> list[float]:
+                   per_network: bool) -> dict[str, float]:
     """Scale the gradients of ``params`` so that their L2 norm is at most ``max_norm``: of all of them
-    together, or (``per_network``) of each top-level network of ``net`` on its own. Returns the norms
-    before clipping (one, or one per network that has parameters in ``params``)."""
-    if not per_network:
-        return [float(torch.nn.utils.clip_grad_norm_(params, max_norm))]
+    together, or (``per_network``) of each top-level network of ``net`` on its own.
+
+    Returns each network's gradient norm before clipping, keyed by its name (``depth_net``, ``pose_net``,
+    ``tape``), for the networks that have a gradient among ``params``.
+    """
     wanted = {id(p) for p in params}
-    norms = []
-    for network in net.children():
-        group = [p for p in network.parameters() if id(p) in wanted]
-        if group:
-            norms.append(float(torch.nn.utils.clip_grad_norm_(group, max_norm)))
-    return norms
+    groups = {name: [p for p in network.parameters() if id(p) in wanted and p.grad is not None]
+              for name, network in net.named_children()}
+    groups = {name: group for name, group in groups.items() if group}
+    norms = {name: torch.nn.utils.get_total_norm([p.grad for p in group]) for name, group in groups.items()}
+    if per_network:
+        for name, group in groups.items():
+            torch.nn.utils.clip_grads_with_norm_(group, max_norm, norms[name])
+    else:
+        torch.nn.utils.clip_grad_norm_(params, max_norm)
+    return {name: float(norm) for name, norm in norms.items()}
 
 
 @dataclass
