@@ -94,8 +94,9 @@ def clip_gradients(net: VOFramework, params: list[torch.nn.Parameter], max_norm:
     if per_network:
         for name, group in groups.items():
             torch.nn.utils.clip_grads_with_norm_(group, max_norm, norms[name])
-    else:  # its own norm over ``params``, not one built from ``norms``: that would round differently from
-        # the runs that made the shipped checkpoint, which clipped exactly this way
+    else:
+        # Its own norm over ``params``, not one built from ``norms``: that would round differently from the
+        # runs that made the shipped checkpoint, which clipped exactly this way.
         torch.nn.utils.clip_grad_norm_(params, max_norm)
     return {name: float(norm) for name, norm in norms.items()}
 
