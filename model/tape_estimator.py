@@ -130,5 +130,5 @@ class TapeEstimator:
             flow = (out.flows[0] if out.flows is not None else out.initial_flow).float()
             groups = make_df_groups(disparity[None], flow[None], net.config.depth.max_disp,
                                     flow_scale_px(net.config))
-            poses = net.tape(groups)[0].float()
+            poses = net.tape(groups, K.reshape(1, 3, 3))[0].float()
         return list(poses.cpu().numpy().astype(np.float64))

@@ -15,6 +15,13 @@ frame t+1 and the optical flow ``F_{t->t+1}`` (2 channels). Stages:
 
 Output ``(B,N,6)``: for each group n, the vector ``[rx, ry, rz, tx, ty, tz]`` of ``T_t_t1`` of its pair
 (the paper's ``T'_{1->0}, T'_{2->1}, ...``).
+
+Two options beyond the paper, both off by default, tell the encoder where in the image each flow vector lies.
+A global average over a forward drive's flow is close to zero (the flow points away from the focus of
+expansion on every side), so the paper's pooled vector carries the forward translation only as far as the
+ResNet's zero padding lets it learn image positions. ``coordinate_channels`` appends each pixel's normalised
+camera coordinates (from ``K``, as F2FPE's intrinsics channels do), and ``pool_grid`` averages over a grid of
+cells in place of the whole map, concatenating the cells before the projection to ``d_model``.
 """
 
 from __future__ import annotations
@@ -22,8 +29,10 @@ from __future__ import annotations
 import math
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
+from model.networks.f2fpe import intrinsics_grid
 from model.networks.resnet import ResNetEncoder
 
 DF_GROUP_CHANNELS = 4
@@ -53,7 +62,8 @@ def make_df_groups(left_disparity: torch.Tensor, flow: torch.Tensor, max_disp: f
 
 
 class TAPE(nn.Module):
-    """DF-Groups ``(B,N,4,H,W)`` -> poses ``(B,N,6)`` of ``T_t_t1`` for each group.
+    """DF-Groups ``(B,N,4,H,W)`` (and, with coordinate channels, the window's ``K (B,3,3)`` at ``H x W``)
+    -> poses ``(B,N,6)`` of ``T_t_t1`` for each group.
 
     Args:
         encoder_depth, encoder_width: the ResNet of the TAPE-Encoder (50 and 64 in the paper).
@@ -62,18 +72,26 @@ class TAPE(nn.Module):
         d_ff: hidden channels of the FFN.
         dropout: dropout rate (0.1).
         rotation_scale, translation_scale: output scaling (radians, metres), as in the Pose Estimator.
+        coordinate_channels: append normalised camera coordinates to each DF-Group (beyond the paper).
+        pool_grid: rows and columns of the average pooling; ``(1, 1)`` is the paper's global average.
     """
 
     def __init__(self, encoder_depth: int = 50, encoder_width: int = 64, d_model: int = 512, heads: int = 2,
                  d_k: int = 256, d_v: int = 256, d_ff: int = 2048, dropout: float = 0.1,
-                 rotation_scale: float = 0.1, translation_scale: float = 1.0) -> None:
+                 rotation_scale: float = 0.1, translation_scale: float = 1.0, coordinate_channels: bool = False,
+                 pool_grid: tuple[int, int] = (1, 1)) -> None:
         super().__init__()
         if heads * d_v != d_model:
             raise ValueError(f"TAPE concatenates its heads into F: heads*d_v ({heads}*{d_v}) must equal "
                              f"d_model ({d_model})")
-        self.encoder = ResNetEncoder(encoder_depth, DF_GROUP_CHANNELS, encoder_width)
-        enc_ch = self.encoder.channels[-1]
-        self.embed = nn.Identity() if enc_ch == d_model else nn.Linear(enc_ch, d_model)
+        if len(pool_grid) != 2 or min(pool_grid) < 1:
+            raise ValueError(f"TAPE's pool grid is (rows, columns), each at least 1, got {tuple(pool_grid)}")
+        self.coordinate_channels = coordinate_channels
+        self.pool_grid = (int(pool_grid[0]), int(pool_grid[1]))
+        self.encoder = ResNetEncoder(encoder_depth, DF_GROUP_CHANNELS + (2 if coordinate_channels else 0),
+                                     encoder_width)
+        pooled_ch = self.encoder.channels[-1] * self.pool_grid[0] * self.pool_grid[1]
+        self.embed = nn.Identity() if pooled_ch == d_model else nn.Linear(pooled_ch, d_model)
         self.heads, self.d_k, self.d_v, self.d_model = heads, d_k, d_v, d_model
         self.w_q = nn.Linear(d_model, heads * d_k, bias=False)
         self.w_k = nn.Linear(d_model, heads * d_k, bias=False)
@@ -88,18 +106,26 @@ class TAPE(nn.Module):
         self.register_buffer("output_scale", torch.tensor([rotation_scale] * 3 + [translation_scale] * 3),
                              persistent=False)
 
-    def embeddings(self, df_groups: torch.Tensor) -> torch.Tensor:
-        """TAPE-Encoder: ``(B,N,4,H,W) -> F (B,N,d_model)`` including the position encoding."""
-        b, n = df_groups.shape[:2]
-        features = self.encoder(df_groups.flatten(0, 1))[-1]
-        pooled = features.mean(dim=(2, 3)).reshape(b, n, -1)
+    def embeddings(self, df_groups: torch.Tensor, K: torch.Tensor | None = None) -> torch.Tensor:
+        """TAPE-Encoder: ``(B,N,4,H,W)`` (with ``K (B,3,3)``) ``-> F (B,N,d_model)`` including the position
+        encoding."""
+        b, n, _, h, w = df_groups.shape
+        x = df_groups.flatten(0, 1)
+        if self.coordinate_channels:
+            if K is None or K.shape != (b, 3, 3):
+                raise ValueError(f"this TAPE reads coordinate channels: pass the window's K (B,3,3) = ({b},3,3), "
+                                 f"got {None if K is None else tuple(K.shape)}")
+            coords = intrinsics_grid(K, h, w).to(x.dtype).repeat_interleave(n, 0)
+            x = torch.cat([x, coords], dim=1)
+        features = self.encoder(x)[-1]
+        pooled = F.adaptive_avg_pool2d(features, self.pool_grid).reshape(b, n, -1)
         embedded = self.embed(pooled)
         return embedded + sinusoidal_position_encoding(n, self.d_model, embedded)
 
-    def forward(self, df_groups: torch.Tensor) -> torch.Tensor:
+    def forward(self, df_groups: torch.Tensor, K: torch.Tensor | None = None) -> torch.Tensor:
         if df_groups.ndim != 5 or df_groups.shape[2] != DF_GROUP_CHANNELS:
             raise ValueError(f"TAPE expects DF-Groups (B,N,4,H,W), got {tuple(df_groups.shape)}")
-        f = self.embeddings(df_groups)
+        f = self.embeddings(df_groups, K)
         b, n, _ = f.shape
         q = self.w_q(f).reshape(b, n, self.heads, self.d_k).transpose(1, 2)
         k = self.w_k(f).reshape(b, n, self.heads, self.d_k).transpose(1, 2)

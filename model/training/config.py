@@ -77,7 +77,11 @@ class PoseNetConfig(_Config):
 
 
 class TAPEConfig(_Config):
-    """TAPE sizes (the paper: ResNet-50, d_model 512, 2 heads of 256, dropout 0.1)."""
+    """TAPE sizes (the paper: ResNet-50, d_model 512, 2 heads of 256, dropout 0.1).
+
+    ``coordinate_channels`` and ``pool_grid`` (beyond the paper; off and ``(1, 1)`` by default) tell TAPE's
+    encoder where each flow vector lies: see :mod:`model.networks.tape`.
+    """
 
     encoder_depth: Literal[18, 50] = 50
     encoder_width: int = 64
@@ -87,6 +91,8 @@ class TAPEConfig(_Config):
     d_v: int = 256
     d_ff: int = 2048
     dropout: float = 0.1
+    coordinate_channels: bool = False
+    pool_grid: tuple[int, int] = (1, 1)
 
 
 class ModelConfig(_Config):

@@ -30,6 +30,15 @@ def _with_options(cfg, section: str, **options):
     return cfg.model_copy(update={section: type(part).model_validate({**part.model_dump(), **update})})
 
 
+def _grid(text: str) -> tuple[int, int]:
+    """``"ROWSxCOLUMNS"`` -> ``(rows, columns)``, each a whole number of at least 1 (ValueError)."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() and int(p) >= 1 for p in parts):
+        raise ValueError(f"--tape-pool-grid takes ROWSxCOLUMNS with whole numbers of at least 1, e.g. 1x3; "
+                         f"got {text!r}")
+    return int(parts[0]), int(parts[1])
+
+
 def _depth_with_width(depth, width: int) -> dict:
     """``depth`` (a ``DepthNetConfig``) as a dict with encoder base ``width`` and its decoder widths scaled by
     ``width / depth.encoder_width`` (rounded, at least 1)."""
@@ -75,6 +84,13 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         tape_detach_inputs: Optional[bool] = typer.Option(
             None, "--tape-detach-inputs/--tape-trains-inputs",
             help="TAPE's DF-Groups carry no gradient into DepthNet and F2FPE (default: the preset's)"),
+        tape_coordinates: Optional[bool] = typer.Option(
+            None, "--tape-coordinates/--tape-no-coordinates",
+            help="TAPE's encoder also reads each pixel's normalised camera coordinates (beyond the paper; "
+                 "default: the preset's, off)"),
+        tape_pool_grid: Optional[str] = typer.Option(
+            None, "--tape-pool-grid",
+            help="ROWSxCOLUMNS of TAPE's average pooling, e.g. 1x3 (default: the preset's, 1x1, the paper's)"),
         pose_depth_detached: Optional[bool] = typer.Option(
             None, "--pose-depth-detached/--pose-trains-depth",
             help="the pose syntheses carry no gradient into DepthNet, which learns from the stereo terms "
@@ -143,6 +159,12 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 cfg = _with_options(cfg, "model", depth=_depth_with_width(cfg.model.depth, depth_width))
             if depth_only:
                 cfg = cfg.model_copy(update={"depth_fraction": 1.0})
+            if tape_coordinates is not None:
+                cfg = _with_options(cfg, "model", tape_net={**cfg.model.tape_net.model_dump(),
+                                                            "coordinate_channels": tape_coordinates})
+            if tape_pool_grid is not None:
+                cfg = _with_options(cfg, "model", tape_net={**cfg.model.tape_net.model_dump(),
+                                                            "pool_grid": _grid(tape_pool_grid)})
             if dis_passes is not None:
                 cfg = _with_options(cfg, "model", ifg={**cfg.model.ifg.model_dump(), "dis_passes": dis_passes})
             if far_disparity_px == 0.0:  # off, as --l-rigid 0 turns its term off
