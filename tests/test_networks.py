@@ -235,6 +235,46 @@ def test_tape_one_pose_per_df_group(h, w):
         TAPE(encoder_depth=18, d_model=64, heads=2, d_k=32, d_v=16)
 
 
+
+def test_tape_coordinate_channels_read_k_and_the_pool_grid_keeps_cells_apart():
+    groups = torch.rand(2, 3, 4, 64, 160)
+    K = torch.tensor([[80.0, 0.0, 80.0], [0.0, 80.0, 32.0], [0.0, 0.0, 1.0]]).repeat(2, 1, 1)
+    moved = K.clone()
+    moved[:, 0, 2] = 40.0  # the principal point a quarter of the width to the left
+    sizes = dict(encoder_depth=18, encoder_width=8, d_model=64, heads=2, d_k=32, d_v=32, d_ff=64)
+    torch.manual_seed(0)
+    paper = TAPE(**sizes).eval()
+    paper.out.weight.data.normal_(std=0.1)
+    torch.testing.assert_close(paper(groups, K), paper(groups, moved))  # the paper's TAPE never reads K
+    torch.manual_seed(0)
+    located = TAPE(**sizes, coordinate_channels=True, pool_grid=(1, 3)).eval()
+    located.out.weight.data.normal_(std=0.1)
+    assert located(groups, K).shape == (2, 3, 6)
+    assert not torch.allclose(located(groups, K), located(groups, moved))
+    # three cells of the last feature map reach the projection to d_model, not their mean
+    assert located.embed.in_features == 3 * located.encoder.channels[-1]
+    with pytest.raises(ValueError, match="K \\(B,3,3\\)"):
+        located(groups)
+    with pytest.raises(ValueError, match="K \\(B,3,3\\)"):
+        located(groups, K[:1])
+    with pytest.raises(ValueError, match="pool grid"):
+        TAPE(**sizes, pool_grid=(0, 3))
+
+
+def test_the_objective_gives_a_located_tape_its_windows_k():
+    cfg = tiny_model_config(tape=True, tape_net=TAPEConfig(encoder_depth=18, encoder_width=8, d_model=64, heads=2,
+                                                           d_k=32, d_v=32, d_ff=64, coordinate_channels=True,
+                                                           pool_grid=(1, 3)))
+    batch = _window_batch(cfg)
+    torch.manual_seed(0)
+    net = VOFramework(cfg).train()
+    assert net.tape.coordinate_channels and net.tape.pool_grid == (1, 3)
+    out = framework_losses(net, batch, preset("cpu").loss.model_copy(update={"pose_consistency": 0.1}), "full")
+    out.total.backward()
+    assert torch.isfinite(out.total) and out.terms["pose_consistency"] > 0.0
+    first_conv = next(p for name, p in net.tape.named_parameters() if name.startswith("encoder."))
+    assert first_conv.shape[1] == 6 and first_conv.grad is not None and first_conv.grad[:, 4:].abs().sum() > 0
+
 def test_paper_preset_matches_the_paper_sizes():
     cfg = preset("paper")
     assert (cfg.model.height, cfg.model.width) == (256, 512)

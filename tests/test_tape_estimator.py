@@ -23,15 +23,20 @@ H, W = 64, 160
 WINDOW = 3
 
 
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
+def _saved_model(directory, **model_update) -> tuple:
+    """A tiny framework (with ``model_update`` applied to its config) saved to ``directory/model.ckpt``."""
     torch.manual_seed(5)
-    config = TrainConfig(preset="test", model=tiny_model_config(H, W), data=DataConfig(window=WINDOW))
+    config = TrainConfig(preset="test", model=tiny_model_config(H, W, **model_update), data=DataConfig(window=WINDOW))
     net = VOFramework(config.model)
     net.tape.out.bias.data = torch.tensor([0.01, -0.02, 0.015, 0.05, -0.02, 0.4])  # visible, non-zero motions
-    path = tmp_path_factory.mktemp("tape") / "model.ckpt"
+    path = directory / "model.ckpt"
     save_checkpoint(path, net, config)
     return path, net.eval()
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return _saved_model(tmp_path_factory.mktemp("tape"))
 
 
 def _first(seq: StereoSequence, n: int) -> StereoSequence:
@@ -48,12 +53,23 @@ def _direct_window(net: VOFramework, frames, K: torch.Tensor) -> np.ndarray:
     out = net.pose_net(x[:-1], x[1:], K.expand(len(frames) - 1, 3, 3), need_flow=True)
     groups = make_df_groups(disparity[None], out.flows[0][None], net.config.depth.max_disp,
                             flow_scale_px(net.config))
-    return net.tape(groups)[0].numpy()
+    return net.tape(groups, K.reshape(1, 3, 3))[0].numpy()
 
 
 @pytest.mark.parametrize("n", [2, 3, 4, 5, 6, 8])
 def test_every_pair_is_predicted_once_by_the_window_that_covers_it(checkpoint, n):
-    path, net = checkpoint
+    _check_every_pair_once(*checkpoint, n)
+
+
+def test_a_tape_that_reads_coordinates_gets_the_sequences_k(tmp_path):
+    tape_net = tiny_model_config(H, W).tape_net.model_copy(update={"coordinate_channels": True, "pool_grid": (1, 3)})
+    path, net = _saved_model(tmp_path, tape_net=tape_net)
+    assert net.tape.coordinate_channels
+    _check_every_pair_once(path, net, 5)
+
+
+def _check_every_pair_once(path, net: VOFramework, n: int) -> None:
+    """The estimator's raw poses over the first ``n`` frames are the covering windows' direct predictions."""
     seq = _first(ps.sequence(frames=8, width=200, height=80), n)
     result = TapeEstimator(path, device="cpu", hold_stationary=False).estimate(seq)
     assert len(result.trajectory) == n

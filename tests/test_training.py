@@ -358,7 +358,8 @@ def test_train_cli_on_a_folder_sequence(tmp_path):
                                          "--out", str(out), "--seed", "3", "--ablation", "baseline+ifg",
                                          "--l-rigid", "0.3", "--rigid-max-px", "12", "--pose-all-pixels",
                                          "--size", "64x160", "--dis-passes", "1", "--far-disparity-px", "0",
-                                         "--clip-per-network", "-q"])
+                                         "--clip-per-network", "--tape-coordinates", "--tape-pool-grid", "1x3",
+                                         "-q"])
     assert result.exit_code == 0, result.output
     assert (out / "last.ckpt").is_file() and (out / "config.json").is_file()
     config = TrainConfig.from_json((out / "config.json").read_text())
@@ -368,6 +369,13 @@ def test_train_cli_on_a_folder_sequence(tmp_path):
     assert (config.model.height, config.model.width, config.model.ifg.dis_passes) == (64, 160, 1)
     assert config.loss.far_disparity_px is None and preset("cpu").loss.far_disparity_px == 1.5
     assert config.optim.grad_clip_per_network and not preset("cpu").optim.grad_clip_per_network
+    paper_tape = preset("cpu").model.tape_net
+    assert (config.model.tape_net.coordinate_channels, config.model.tape_net.pool_grid) == (True, (1, 3))
+    assert (paper_tape.coordinate_channels, paper_tape.pool_grid) == (False, (1, 1))
+    for grid in ("1x0", "3", "ax3"):
+        bad_grid = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--tape-pool-grid",
+                                               grid, "--out", str(tmp_path / "grid"), "-q"])
+        assert bad_grid.exit_code == 2 and "--tape-pool-grid" in bad_grid.output, bad_grid.output
     not_positive = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data),
                                                "--far-disparity-px", "-1", "--out", str(tmp_path / "far"), "-q"])
     assert not_positive.exit_code == 2 and "far_disparity_px" in not_positive.output, not_positive.output
