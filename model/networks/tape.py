@@ -17,9 +17,9 @@ Output ``(B,N,6)``: for each group n, the vector ``[rx, ry, rz, tx, ty, tz]`` of
 (the paper's ``T'_{1->0}, T'_{2->1}, ...``).
 
 Two options beyond the paper, both off by default, tell the encoder where in the image each flow vector lies.
-A global average over a forward drive's flow is close to zero (the flow points away from the focus of
-expansion on every side), so the paper's pooled vector carries the forward translation only as far as the
-ResNet's zero padding lets it learn image positions. ``coordinate_channels`` appends each pixel's normalised
+Driving forward, the flow points left on the image's left and right on its right, and a global average
+cancels the two, so the paper's pooled vector carries the forward translation only through what the ResNet
+learns of image positions (from its zero padding) and of the ground's flow below the horizon. ``coordinate_channels`` appends each pixel's normalised
 camera coordinates (from ``K``, as F2FPE's intrinsics channels do), and ``pool_grid`` averages over a grid of
 cells in place of the whole map, concatenating the cells before the projection to ``d_model``.
 """
