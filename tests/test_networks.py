@@ -235,7 +235,6 @@ def test_tape_one_pose_per_df_group(h, w):
         TAPE(encoder_depth=18, d_model=64, heads=2, d_k=32, d_v=16)
 
 
-
 def test_tape_coordinate_channels_read_k_and_the_pool_grid_keeps_cells_apart():
     groups = torch.rand(2, 3, 4, 64, 160)
     K = torch.tensor([[80.0, 0.0, 80.0], [0.0, 80.0, 32.0], [0.0, 0.0, 1.0]]).repeat(2, 1, 1)
@@ -274,6 +273,7 @@ def test_the_objective_gives_a_located_tape_its_windows_k():
     assert torch.isfinite(out.total) and out.terms["pose_consistency"] > 0.0
     first_conv = next(p for name, p in net.tape.named_parameters() if name.startswith("encoder."))
     assert first_conv.shape[1] == 6 and first_conv.grad is not None and first_conv.grad[:, 4:].abs().sum() > 0
+
 
 def test_paper_preset_matches_the_paper_sizes():
     cfg = preset("paper")

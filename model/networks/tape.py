@@ -19,9 +19,10 @@ Output ``(B,N,6)``: for each group n, the vector ``[rx, ry, rz, tx, ty, tz]`` of
 Two options beyond the paper, both off by default, tell the encoder where in the image each flow vector lies.
 Driving forward, the flow points left on the image's left and right on its right, and a global average
 cancels the two, so the paper's pooled vector carries the forward translation only through what the ResNet
-learns of image positions (from its zero padding) and of the ground's flow below the horizon. ``coordinate_channels`` appends each pixel's normalised
-camera coordinates (from ``K``, as F2FPE's intrinsics channels do), and ``pool_grid`` averages over a grid of
-cells in place of the whole map, concatenating the cells before the projection to ``d_model``.
+learns of image positions (from its zero padding) and of the ground's flow below the horizon.
+``coordinate_channels`` appends each pixel's normalised camera coordinates (from ``K``, as F2FPE's intrinsics
+channels do), and ``pool_grid`` averages over a grid of cells in place of the whole map, concatenating the
+cells before the projection to ``d_model``.
 """
 
 from __future__ import annotations

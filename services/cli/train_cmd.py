@@ -159,12 +159,9 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
                 cfg = _with_options(cfg, "model", depth=_depth_with_width(cfg.model.depth, depth_width))
             if depth_only:
                 cfg = cfg.model_copy(update={"depth_fraction": 1.0})
-            if tape_coordinates is not None:
-                cfg = _with_options(cfg, "model", tape_net={**cfg.model.tape_net.model_dump(),
-                                                            "coordinate_channels": tape_coordinates})
-            if tape_pool_grid is not None:
-                cfg = _with_options(cfg, "model", tape_net={**cfg.model.tape_net.model_dump(),
-                                                            "pool_grid": _grid(tape_pool_grid)})
+            tape_net = _with_options(cfg.model, "tape_net", coordinate_channels=tape_coordinates,
+                                     pool_grid=None if tape_pool_grid is None else _grid(tape_pool_grid)).tape_net
+            cfg = _with_options(cfg, "model", tape_net=tape_net.model_dump())
             if dis_passes is not None:
                 cfg = _with_options(cfg, "model", ifg={**cfg.model.ifg.model_dump(), "dis_passes": dis_passes})
             if far_disparity_px == 0.0:  # off, as --l-rigid 0 turns its term off
