@@ -7,7 +7,8 @@ training window length ``n`` (``config.data.window``), each window sharing its f
 window's last, so every pair ``(t, t+1)`` is predicted exactly once; a last, shorter remainder is predicted
 inside the full window that ends at the last frame. For each window DepthNet gives the left inverse depths,
 the pair network gives the forward flows (the Final Flow Generator's finest flow, or the IFG's when there is
-no FFG) and TAPE maps the DF-Groups to the window's ``T_t_t1``; the steps are integrated like F2FPE's.
+no FFG) and TAPE maps the DF-Groups (and, for a TAPE that refines the pair network's poses, those poses) to
+the window's ``T_t_t1``; the steps are integrated like F2FPE's.
 Stationary frames are held at the identity as in :class:`~model.inference.LearnedEstimator`.
 """
 
@@ -130,5 +131,6 @@ class TapeEstimator:
             flow = (out.flows[0] if out.flows is not None else out.initial_flow).float()
             groups = make_df_groups(disparity[None], flow[None], net.config.depth.max_disp,
                                     flow_scale_px(net.config))
-            poses = net.tape(groups, K.reshape(1, 3, 3))[0].float()
+            pair_poses = out.pose[None].float() if net.tape.refines_pair_poses else None
+            poses = net.tape(groups, K.reshape(1, 3, 3), pair_poses)[0].float()
         return list(poses.cpu().numpy().astype(np.float64))

@@ -260,6 +260,52 @@ def test_tape_coordinate_channels_read_k_and_the_pool_grid_keeps_cells_apart():
         TAPE(**sizes, pool_grid=(0, 3))
 
 
+def test_a_refining_tape_starts_from_the_pair_poses_and_reads_them():
+    groups = torch.rand(2, 3, 4, 64, 96)
+    pair_poses = torch.tensor([0.01, -0.02, 0.005, 0.1, -0.05, 1.2]).repeat(2, 3, 1)
+    sizes = dict(encoder_depth=18, encoder_width=8, d_model=64, heads=2, d_k=32, d_v=32, d_ff=64)
+    torch.manual_seed(0)
+    refining = TAPE(**sizes, refines_pair_poses=True).eval()
+    # at initialisation TAPE's poses are the poses it refines
+    torch.testing.assert_close(refining(groups, pair_poses=pair_poses), pair_poses)
+    refining.out.weight.data.normal_(std=0.1)
+    correction = refining(groups, pair_poses=pair_poses) - pair_poses
+    other = pair_poses.clone()
+    other[..., 5] = 0.3
+    # the correction depends on the poses read, not only on the DF-Groups
+    assert not torch.allclose(correction, refining(groups, pair_poses=other) - other)
+    with pytest.raises(ValueError, match="refines the pair network's poses"):
+        refining(groups)
+    with pytest.raises(ValueError, match="refines the pair network's poses"):
+        refining(groups, pair_poses=pair_poses[:, :2])
+    with pytest.raises(ValueError, match="does not read the pair network's poses"):
+        TAPE(**sizes)(groups, pair_poses=pair_poses)
+
+
+def test_a_refining_tape_trains_from_the_pair_poses_without_training_the_pair_network():
+    tape_net = TAPEConfig(encoder_depth=18, encoder_width=8, d_model=64, heads=2, d_k=32, d_v=32, d_ff=64,
+                          refines_pair_poses=True)
+    cfg = tiny_model_config(tape=True, tape_net=tape_net)
+    batch = _window_batch(cfg)
+    # L_pc off and TAPE's inputs detached: then no TAPE term may reach the pair network
+    loss = preset("cpu").loss.model_copy(update={"pose_consistency": 0.0, "pose_consistency_gated": True,
+                                                 "tape_detach_inputs": True})
+    torch.manual_seed(0)
+    net = VOFramework(cfg).train()
+    out = framework_losses(net, batch, loss, "full")
+    out.total.backward()
+    # the correction (zero at first) learns from TAPE's synthesis
+    assert out.terms["tape_pose"] > 0.0 and net.tape.out.weight.grad.abs().sum() > 0
+    with_tape = [p.grad.clone() for p in net.pose_net.parameters() if p.grad is not None]
+    net.zero_grad()
+    net.tape = None
+    framework_losses(net, batch, loss, "full").total.backward()
+    without_tape = [p.grad for p in net.pose_net.parameters() if p.grad is not None]
+    assert len(with_tape) == len(without_tape) > 0
+    for a, b in zip(with_tape, without_tape):
+        torch.testing.assert_close(a, b)
+
+
 def test_the_objective_gives_a_located_tape_its_windows_k():
     cfg = tiny_model_config(tape=True, tape_net=TAPEConfig(encoder_depth=18, encoder_width=8, d_model=64, heads=2,
                                                            d_k=32, d_v=32, d_ff=64, coordinate_channels=True,

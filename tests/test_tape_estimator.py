@@ -53,7 +53,8 @@ def _direct_window(net: VOFramework, frames, K: torch.Tensor) -> np.ndarray:
     out = net.pose_net(x[:-1], x[1:], K.expand(len(frames) - 1, 3, 3), need_flow=True)
     groups = make_df_groups(disparity[None], out.flows[0][None], net.config.depth.max_disp,
                             flow_scale_px(net.config))
-    return net.tape(groups, K.reshape(1, 3, 3))[0].numpy()
+    pair_poses = out.pose[None] if net.tape.refines_pair_poses else None
+    return net.tape(groups, K.reshape(1, 3, 3), pair_poses)[0].numpy()
 
 
 @pytest.mark.parametrize("n", [2, 3, 4, 5, 6, 8])
@@ -65,6 +66,13 @@ def test_a_tape_that_reads_coordinates_gets_the_sequences_k(tmp_path):
     tape_net = tiny_model_config(H, W).tape_net.model_copy(update={"coordinate_channels": True, "pool_grid": (1, 3)})
     path, net = _saved_model(tmp_path, tape_net=tape_net)
     assert net.tape.coordinate_channels
+    _check_every_pair_once(path, net, 5)
+
+
+def test_a_tape_that_refines_the_pair_poses_reads_f2fpes(tmp_path):
+    tape_net = tiny_model_config(H, W).tape_net.model_copy(update={"refines_pair_poses": True})
+    path, net = _saved_model(tmp_path, tape_net=tape_net)
+    assert net.tape.refines_pair_poses
     _check_every_pair_once(path, net, 5)
 
 

@@ -359,7 +359,7 @@ def test_train_cli_on_a_folder_sequence(tmp_path):
                                          "--l-rigid", "0.3", "--rigid-max-px", "12", "--pose-all-pixels",
                                          "--size", "64x160", "--dis-passes", "1", "--far-disparity-px", "0",
                                          "--clip-per-network", "--tape-coordinates", "--tape-pool-grid", "1x3",
-                                         "-q"])
+                                         "--tape-refines-pairs", "-q"])
     assert result.exit_code == 0, result.output
     assert (out / "last.ckpt").is_file() and (out / "config.json").is_file()
     config = TrainConfig.from_json((out / "config.json").read_text())
@@ -372,6 +372,7 @@ def test_train_cli_on_a_folder_sequence(tmp_path):
     paper_tape = preset("cpu").model.tape_net
     assert (config.model.tape_net.coordinate_channels, config.model.tape_net.pool_grid) == (True, (1, 3))
     assert (paper_tape.coordinate_channels, paper_tape.pool_grid) == (False, (1, 1))
+    assert config.model.tape_net.refines_pair_poses and not paper_tape.refines_pair_poses
     for grid in ("1x0", "3", "ax3"):
         bad_grid = runner.invoke(build_app(), ["train", "--config", "cpu", "--data", str(data), "--tape-pool-grid",
                                                grid, "--out", str(tmp_path / "grid"), "-q"])

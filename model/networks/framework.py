@@ -75,7 +75,7 @@ class VOFramework(nn.Module):
         self.pose_net = build_pose_net(config) if "pose" in parts else None
         self.tape = (TAPE(t.encoder_depth, t.encoder_width, t.d_model, t.heads, t.d_k, t.d_v, t.d_ff, t.dropout,
                           config.pose.rotation_scale, config.pose.translation_scale, t.coordinate_channels,
-                          t.pool_grid)
+                          t.pool_grid, t.refines_pair_poses)
                      if ("tape" in parts and config.tape) else None)
 
     @property

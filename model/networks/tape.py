@@ -23,6 +23,13 @@ learns of image positions (from its zero padding) and of the ground's flow below
 ``coordinate_channels`` appends each pixel's normalised camera coordinates (from ``K``, as F2FPE's intrinsics
 channels do), and ``pool_grid`` averages over a grid of cells in place of the whole map, concatenating the
 cells before the projection to ``d_model``.
+
+A third option beyond the paper, off by default: ``refines_pair_poses``. TAPE then reads the pair network's
+poses of the window ``(B,N,6)`` (embedded by a linear layer and added to ``F``) and predicts a correction to
+them: its output is those poses plus the decoder's vector, zero at initialisation. A TAPE trained from
+scratch starts far worse than F2FPE and stays worse at the ``cpu`` budget, so it has little to teach; one that
+starts from F2FPE's poses can only teach where the window's context improves on them. The training
+objective passes the poses without gradient, so this path never trains the pair network.
 """
 
 from __future__ import annotations
@@ -75,12 +82,13 @@ class TAPE(nn.Module):
         rotation_scale, translation_scale: output scaling (radians, metres), as in the Pose Estimator.
         coordinate_channels: append normalised camera coordinates to each DF-Group (beyond the paper).
         pool_grid: rows and columns of the average pooling; ``(1, 1)`` is the paper's global average.
+        refines_pair_poses: read the pair network's poses and predict a correction to them (beyond the paper).
     """
 
     def __init__(self, encoder_depth: int = 50, encoder_width: int = 64, d_model: int = 512, heads: int = 2,
                  d_k: int = 256, d_v: int = 256, d_ff: int = 2048, dropout: float = 0.1,
                  rotation_scale: float = 0.1, translation_scale: float = 1.0, coordinate_channels: bool = False,
-                 pool_grid: tuple[int, int] = (1, 1)) -> None:
+                 pool_grid: tuple[int, int] = (1, 1), refines_pair_poses: bool = False) -> None:
         super().__init__()
         if heads * d_v != d_model:
             raise ValueError(f"TAPE concatenates its heads into F: heads*d_v ({heads}*{d_v}) must equal "
@@ -102,8 +110,13 @@ class TAPE(nn.Module):
         self.ffn = nn.Sequential(nn.Conv1d(d_model, d_ff, 1), nn.ReLU(inplace=True), nn.Conv1d(d_ff, d_model, 1))
         self.norm_ffn = nn.LayerNorm(d_model)
         self.out = nn.Conv1d(d_model, 6, 1)
-        nn.init.normal_(self.out.weight, std=1e-3)
+        if refines_pair_poses:  # starts exactly at the pair network's poses
+            nn.init.zeros_(self.out.weight)
+        else:
+            nn.init.normal_(self.out.weight, std=1e-3)
         nn.init.zeros_(self.out.bias)
+        self.refines_pair_poses = refines_pair_poses
+        self.pose_embed = nn.Linear(6, d_model) if refines_pair_poses else None
         self.register_buffer("output_scale", torch.tensor([rotation_scale] * 3 + [translation_scale] * 3),
                              persistent=False)
 
@@ -123,11 +136,21 @@ class TAPE(nn.Module):
         embedded = self.embed(pooled)
         return embedded + sinusoidal_position_encoding(n, self.d_model, embedded)
 
-    def forward(self, df_groups: torch.Tensor, K: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, df_groups: torch.Tensor, K: torch.Tensor | None = None,
+                pair_poses: torch.Tensor | None = None) -> torch.Tensor:
+        """Poses ``(B,N,6)`` of the groups; ``pair_poses (B,N,6)``, the pair network's, only with
+        ``refines_pair_poses`` (and then required)."""
         if df_groups.ndim != 5 or df_groups.shape[2] != DF_GROUP_CHANNELS:
             raise ValueError(f"TAPE expects DF-Groups (B,N,4,H,W), got {tuple(df_groups.shape)}")
         f = self.embeddings(df_groups, K)
         b, n, _ = f.shape
+        if self.pose_embed is not None:
+            if pair_poses is None or pair_poses.shape != (b, n, 6):
+                raise ValueError(f"this TAPE refines the pair network's poses: pass them as (B,N,6) = ({b},{n},6), "
+                                 f"got {None if pair_poses is None else tuple(pair_poses.shape)}")
+            f = f + self.pose_embed(pair_poses.to(f.dtype) / self.output_scale.to(f.dtype))
+        elif pair_poses is not None:
+            raise ValueError("this TAPE does not read the pair network's poses (refines_pair_poses is off)")
         q = self.w_q(f).reshape(b, n, self.heads, self.d_k).transpose(1, 2)
         k = self.w_k(f).reshape(b, n, self.heads, self.d_k).transpose(1, 2)
         v = self.w_v(f).reshape(b, n, self.heads, self.d_v).transpose(1, 2)
@@ -136,5 +159,5 @@ class TAPE(nn.Module):
         q_prime = self.norm_attention(f + self.dropout(heads))
         ffn = self.ffn(q_prime.transpose(1, 2)).transpose(1, 2)
         x = self.norm_ffn(q_prime + self.dropout(ffn))
-        poses = self.out(x.transpose(1, 2)).transpose(1, 2)
-        return poses * self.output_scale.to(poses.dtype)
+        poses = self.out(x.transpose(1, 2)).transpose(1, 2) * self.output_scale.to(x.dtype)
+        return poses if pair_poses is None else pair_poses.to(poses.dtype) + poses

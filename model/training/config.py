@@ -80,7 +80,8 @@ class TAPEConfig(_Config):
     """TAPE sizes (the paper: ResNet-50, d_model 512, 2 heads of 256, dropout 0.1).
 
     ``coordinate_channels`` and ``pool_grid`` (beyond the paper; off and ``(1, 1)`` by default) tell TAPE's
-    encoder where each flow vector lies: see :mod:`model.networks.tape`.
+    encoder where each flow vector lies, and ``refines_pair_poses`` (beyond the paper; off by default) makes
+    TAPE correct the pair network's poses instead of predicting its own: see :mod:`model.networks.tape`.
     """
 
     encoder_depth: Literal[18, 50] = 50
@@ -93,6 +94,7 @@ class TAPEConfig(_Config):
     dropout: float = 0.1
     coordinate_channels: bool = False
     pool_grid: tuple[int, int] = (1, 1)
+    refines_pair_poses: bool = False
 
 
 class ModelConfig(_Config):

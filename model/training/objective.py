@@ -399,7 +399,8 @@ def framework_losses(net: VOFramework, batch: Batch, cfg: LossConfig, stage: str
                                     net.config.depth.max_disp, norm_px)
             if cfg.tape_detach_inputs:
                 groups = groups.detach()
-            tape_poses = net.tape(groups, batch.K).float()
+            tape_poses = net.tape(groups, batch.K,
+                                  poses.detach().float() if net.tape.refines_pair_poses else None).float()
             T_tape = pose_vector_to_matrix(tape_poses.flatten(0, 1))
             if cfg.pose_consistency_gated:
                 tape_better = first_pose_explains_better(

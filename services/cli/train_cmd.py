@@ -91,6 +91,10 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         tape_pool_grid: Optional[str] = typer.Option(
             None, "--tape-pool-grid",
             help="ROWSxCOLUMNS of TAPE's average pooling, e.g. 1x3 (default: the preset's, 1x1, the paper's)"),
+        tape_refines_pairs: Optional[bool] = typer.Option(
+            None, "--tape-refines-pairs/--tape-own-poses",
+            help="TAPE reads F2FPE's poses of the window and predicts a correction to them (beyond the paper; "
+                 "default: the preset's, off)"),
         pose_depth_detached: Optional[bool] = typer.Option(
             None, "--pose-depth-detached/--pose-trains-depth",
             help="the pose syntheses carry no gradient into DepthNet, which learns from the stereo terms "
@@ -160,6 +164,7 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             if depth_only:
                 cfg = cfg.model_copy(update={"depth_fraction": 1.0})
             tape_net = _with_options(cfg.model, "tape_net", coordinate_channels=tape_coordinates,
+                                     refines_pair_poses=tape_refines_pairs,
                                      pool_grid=None if tape_pool_grid is None else _grid(tape_pool_grid)).tape_net
             cfg = _with_options(cfg, "model", tape_net=tape_net.model_dump())
             if dis_passes is not None:
