@@ -115,10 +115,14 @@ class TAPE(nn.Module):
         else:
             nn.init.normal_(self.out.weight, std=1e-3)
         nn.init.zeros_(self.out.bias)
-        self.refines_pair_poses = refines_pair_poses
         self.pose_embed = nn.Linear(6, d_model) if refines_pair_poses else None
         self.register_buffer("output_scale", torch.tensor([rotation_scale] * 3 + [translation_scale] * 3),
                              persistent=False)
+
+    @property
+    def refines_pair_poses(self) -> bool:
+        """Whether this TAPE reads the pair network's poses and predicts a correction to them."""
+        return self.pose_embed is not None
 
     def embeddings(self, df_groups: torch.Tensor, K: torch.Tensor | None = None) -> torch.Tensor:
         """TAPE-Encoder: ``(B,N,4,H,W)`` (with ``K (B,3,3)``) ``-> F (B,N,d_model)`` including the position
@@ -144,7 +148,7 @@ class TAPE(nn.Module):
             raise ValueError(f"TAPE expects DF-Groups (B,N,4,H,W), got {tuple(df_groups.shape)}")
         f = self.embeddings(df_groups, K)
         b, n, _ = f.shape
-        if self.pose_embed is not None:
+        if self.refines_pair_poses:
             if pair_poses is None or pair_poses.shape != (b, n, 6):
                 raise ValueError(f"this TAPE refines the pair network's poses: pass them as (B,N,6) = ({b},{n},6), "
                                  f"got {None if pair_poses is None else tuple(pair_poses.shape)}")
