@@ -15,7 +15,13 @@ F2FPE steps ``T_t_t1`` are compared with the ground truth's, frame by frame, on 
 * ``t_err / r_err``: the KITTI metric as the bench scores it, then with every step's rotation replaced by the
   true one (``true_rotations``: what the translations alone cost), with only the yaw kept from the estimate
   (``yaw_only``: what the yaw errors alone cost), with only the roll replaced by the truth (``true_roll``)
-  and with every step's length replaced by the true one, its rotation and direction kept (``true_lengths``).
+  and with every step's length replaced by the true one, its rotation and direction kept (``true_lengths``);
+* ``smoothed_steps``: the same metric with every step's error replaced by that error's mean over the W steps
+  centred on it, for each W in :data:`SMOOTHING_STEPS` and for the whole drive (``drive``). A step's error is
+  its rotation error ``R_true^T R_est`` as Euler angles and its translation error ``t_est - t_true``. What is
+  left is the part of the error that W consecutive steps share: a perfect smoother over a window of W steps
+  would leave exactly that, since consistency within the window cannot reveal an error the whole window
+  shares. Over the whole drive only the constant bias is left. TAPE's window of 3 frames holds 2 steps.
 
 ``--mirror-average`` reads each step as the mean of the network's readings of the pair and of the mirrored pair
 (``LearnedEstimator(mirror_average=True)``): a bias that flips sign between them cancels in it.
@@ -46,6 +52,31 @@ from model.trajectory import Trajectory
 MOVING_M = 0.05
 YAW, ROLL = 1, 2  # ry: the camera's y axis points down, so yaw is the rotation about it; rz: the optical axis
 STEP_BINS_M = (0.05, 0.5, 1.0, 1.5, 3.0)
+SMOOTHING_STEPS = (3, 5, 9, 33)
+
+
+def smoothed_errors(steps_true: np.ndarray, steps_est: np.ndarray, window: int | None) -> np.ndarray:
+    """``steps_est (N,4,4)`` with each step's error against ``steps_true (N,4,4)`` averaged over ``window`` steps.
+
+    The error of step k is ``(euler(R_true^T R_est), t_est - t_true)``; its centred mean over ``window`` steps
+    (odd; fewer at the drive's ends; ``None``: the whole drive) is put back onto the true step. ``window=1``
+    returns the estimate itself.
+    """
+    if window is not None and (window < 1 or window % 2 == 0):
+        raise ValueError(f"the smoothing window must be an odd number of steps, got {window}")
+    R_true, R_est = steps_true[:, :3, :3], steps_est[:, :3, :3]
+    errors = np.concatenate([matrix_to_euler(np.swapaxes(R_true, 1, 2) @ R_est),
+                             steps_est[:, :3, 3] - steps_true[:, :3, 3]], axis=1)
+    if window is None:
+        mean = np.broadcast_to(errors.mean(axis=0), errors.shape)
+    else:
+        kernel = np.ones(window)
+        counts = np.convolve(np.ones(len(errors)), kernel, mode="same")
+        mean = np.stack([np.convolve(errors[:, i], kernel, mode="same") for i in range(6)], axis=1) / counts[:, None]
+    out = steps_true.copy()
+    out[:, :3, :3] = R_true @ euler_to_matrix(mean[:, :3])
+    out[:, :3, 3] = steps_true[:, :3, 3] + mean[:, 3:]
+    return out
 
 
 def _one_axis_from(steps: np.ndarray, euler: np.ndarray, other_euler: np.ndarray, axis: int) -> np.ndarray:
@@ -95,6 +126,8 @@ def breakdown(gt: Trajectory, estimate: Trajectory) -> dict:
         "yaw_only": score(yaw_only),
         "true_roll": score(true_roll),
         "true_lengths": score(true_lengths),
+        "smoothed_steps": {**{str(w): score(smoothed_errors(steps_true, steps_est, w)) for w in SMOOTHING_STEPS},
+                           "drive": score(smoothed_errors(steps_true, steps_est, None))},
     }
 
 
@@ -121,6 +154,8 @@ def main() -> None:
     means = {f"mean_{key}": np.mean([r[key] for r in rows.values()], axis=0).round(4).tolist()
              for key in ("bias_deg_per_frame", "roll_per_m_deg", "t_err_r_err", "true_rotations", "true_roll",
                          "true_lengths")}
+    means["mean_smoothed_steps"] = {key: np.mean([r["smoothed_steps"][key] for r in rows.values()], axis=0)
+                                    .round(4).tolist() for key in next(iter(rows.values()))["smoothed_steps"]}
     print(json.dumps({"checkpoint": str(checkpoint), "mirror_average": args.mirror_average, **means}))
 
 

@@ -42,3 +42,35 @@ def test_a_roll_that_grows_with_speed_and_steps_short_at_speed_are_read_as_such(
     assert row["true_roll"][1] < 0.1 * row["t_err_r_err"][1]
     assert row["true_lengths"][0] < row["t_err_r_err"][0]
     assert row["true_rotations"][1] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_smoothing_the_step_errors_keeps_a_shared_error_and_removes_one_that_alternates(script):
+    rng = np.random.default_rng(1)
+    step_m = rng.uniform(0.5, 1.4, 400)
+    euler_true = np.zeros((400, 3))
+    euler_true[:, 1] = np.radians(0.3) * np.sin(np.arange(400) / 30.0)
+    gt = _drive(step_m, euler_true)
+    steps_true = gt.relative_motions()
+    # a yaw bias that every step shares, and a step-length error that flips sign from step to step
+    euler_est = euler_true.copy()
+    euler_est[:, 1] += np.radians(0.02)
+    alternating = 1.0 + 0.05 * (-1.0) ** np.arange(400)
+    steps_est = _drive(step_m * alternating, euler_est).relative_motions()
+    np.testing.assert_allclose(script.smoothed_errors(steps_true, steps_est, 1), steps_est, atol=1e-12)
+    smoothed = script.smoothed_errors(steps_true, steps_est, 3)
+    interior = slice(1, -1)
+    np.testing.assert_allclose(script.matrix_to_euler(smoothed[interior, :3, :3])[:, 1] - euler_true[interior, 1],
+                               np.radians(0.02), atol=1e-9)  # the shared bias stays
+    def length_error(steps: np.ndarray) -> float:
+        return float(np.abs(np.linalg.norm(steps[interior, :3, 3], axis=1) / step_m[interior] - 1.0).mean())
+
+    assert length_error(steps_est) == pytest.approx(0.05)
+    assert length_error(smoothed) < 0.5 * 0.05  # the alternating error mostly goes, more so over more steps
+    assert length_error(script.smoothed_errors(steps_true, steps_est, 9)) < 0.2 * 0.05
+    drive = script.smoothed_errors(steps_true, steps_est, None)
+    np.testing.assert_allclose(script.matrix_to_euler(drive[:, :3, :3])[:, 1] - euler_true[:, 1], np.radians(0.02),
+                               atol=1e-9)
+    row = script.breakdown(gt, _drive(step_m * alternating, euler_est))
+    assert set(row["smoothed_steps"]) == {"3", "5", "9", "33", "drive"}
+    with pytest.raises(ValueError, match="odd"):
+        script.smoothed_errors(steps_true, steps_est, 4)
