@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from model.geometry import euler_to_matrix
+from model.geometry import euler_to_matrix, matrix_to_euler
 from model.trajectory import Trajectory
 from tests.script_module import load_script
 
@@ -55,12 +55,14 @@ def test_smoothing_the_step_errors_keeps_a_shared_error_and_removes_one_that_alt
     euler_est = euler_true.copy()
     euler_est[:, 1] += np.radians(0.02)
     alternating = 1.0 + 0.05 * (-1.0) ** np.arange(400)
-    steps_est = _drive(step_m * alternating, euler_est).relative_motions()
+    estimate = _drive(step_m * alternating, euler_est)
+    steps_est = estimate.relative_motions()
     np.testing.assert_allclose(script.smoothed_errors(steps_true, steps_est, 1), steps_est, atol=1e-12)
     smoothed = script.smoothed_errors(steps_true, steps_est, 3)
     interior = slice(1, -1)
-    np.testing.assert_allclose(script.matrix_to_euler(smoothed[interior, :3, :3])[:, 1] - euler_true[interior, 1],
+    np.testing.assert_allclose(matrix_to_euler(smoothed[interior, :3, :3])[:, 1] - euler_true[interior, 1],
                                np.radians(0.02), atol=1e-9)  # the shared bias stays
+
     def length_error(steps: np.ndarray) -> float:
         return float(np.abs(np.linalg.norm(steps[interior, :3, 3], axis=1) / step_m[interior] - 1.0).mean())
 
@@ -68,9 +70,9 @@ def test_smoothing_the_step_errors_keeps_a_shared_error_and_removes_one_that_alt
     assert length_error(smoothed) < 0.5 * 0.05  # the alternating error mostly goes, more so over more steps
     assert length_error(script.smoothed_errors(steps_true, steps_est, 9)) < 0.2 * 0.05
     drive = script.smoothed_errors(steps_true, steps_est, None)
-    np.testing.assert_allclose(script.matrix_to_euler(drive[:, :3, :3])[:, 1] - euler_true[:, 1], np.radians(0.02),
+    np.testing.assert_allclose(matrix_to_euler(drive[:, :3, :3])[:, 1] - euler_true[:, 1], np.radians(0.02),
                                atol=1e-9)
-    row = script.breakdown(gt, _drive(step_m * alternating, euler_est))
+    row = script.breakdown(gt, estimate)
     assert set(row["smoothed_steps"]) == {"3", "5", "9", "33", "drive"}
     with pytest.raises(ValueError, match="odd"):
         script.smoothed_errors(steps_true, steps_est, 4)
