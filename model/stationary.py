@@ -62,7 +62,7 @@ undo the whole stop. On the malaga-like bench drives, before fine-tuning, the de
 then; the frame after it would then be checked against such a step. Reading those lone verdicts with their
 neighbours (below) prevents that: with both rules the stops there drift 5.8, 0.1 and 4.1 cm, almost all of
 it the network's step on the frame where the car starts off (50, 13 and 32 cm without the hold; the
-README's stops section).
+README's stationary hold table, its history in docs/accuracy.md).
 :class:`model.inference.LearnedEstimator` asks :func:`confirm_motion`; TAPE's estimator, whose steps are far
 less accurate, keeps the image verdicts alone (read with their neighbours, below). The step cannot overrule
 ``ROTATING``: a network reads a settling body's pitch as up to a few centimetres of translation, which is why

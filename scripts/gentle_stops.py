@@ -15,7 +15,7 @@ two holds that error minus the no-hold one (``moving_cost_m``: what the hold cos
     python scripts/gentle_stops.py --brake 1.0 --seeds 21-26 [--size 188x620] [--checkpoint default] [--json OUT]
 
 About 20 s per drive on 2 CPU cores (90 frames at 188x620, rendered three times; about 3 times that at the
-full 376x1241). The README's stationary section quotes its output for ``--brake`` 1.5, 1.0 and 0.5, for
+full 376x1241). docs/accuracy.md's stationary hold section quotes its output for ``--brake`` 1.5, 1.0 and 0.5, for
 ``--brake 1.0 --seeds 21-23 --size 376x1241`` and for ``--brake 2.5 --seeds 40-49``; the numbers need the
 renderer's ground truth.
 """

@@ -31,7 +31,7 @@ F2FPE steps ``T_t_t1`` are compared with the ground truth's, frame by frame, on 
 The bench's drives (seeds 1, 3, 4) are the test set; choose between checkpoints of one run (its average or its
 last iterate, say) on the validation drives, ``--seeds 6,7,8``, which neither training nor the bench uses.
 
-The numbers are diagnostics for the README's accuracy section; they need the renderer's ground truth.
+The numbers are diagnostics for docs/accuracy.md (and the README's accuracy section); they need the renderer's ground truth.
 """
 
 from __future__ import annotations

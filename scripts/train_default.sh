@@ -20,7 +20,7 @@
 # On 2 CPU cores each training run takes about 35-65 minutes (see model/assets/README.md), the distillation
 # about 16-23 minutes after 14 minutes of caching frames, pose hints and flows, and its second part 7-9 minutes. A rerun on another
 # CPU does not repeat the shipped weights to the digit: torch picks its CPU kernels by instruction set, and
-# training amplifies their rounding differences (README, "One recipe, four runs").
+# training amplifies their rounding differences (docs/accuracy.md, "One recipe, four runs").
 set -euo pipefail
 OUT=${1:-runs/default}
 SEEDS=$(seq 1000 1009)

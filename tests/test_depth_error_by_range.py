@@ -1,4 +1,4 @@
-"""scripts/depth_error_by_range.py: the disparity error by true depth that the README reads DepthNet's bias from."""
+"""scripts/depth_error_by_range.py: the disparity error by true depth that docs/accuracy.md reads DepthNet's bias from."""
 
 import numpy as np
 import pytest

@@ -1,4 +1,4 @@
-"""scripts/flow_length_bias.py: the length-ratio reading behind the README's flow table."""
+"""scripts/flow_length_bias.py: the length-ratio reading behind the flow table of docs/accuracy.md."""
 
 import cv2
 import numpy as np

@@ -1,4 +1,4 @@
-"""scripts/pose_error_breakdown.py: the per-axis bias, roll-per-metre and step-length readings of the README."""
+"""scripts/pose_error_breakdown.py: the per-axis bias, roll-per-metre and step-length readings of docs/accuracy.md."""
 
 import numpy as np
 import pytest

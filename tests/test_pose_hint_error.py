@@ -1,4 +1,4 @@
-"""scripts/pose_hint_error.py: the reading of the pose hints against the truth behind the README's figures."""
+"""scripts/pose_hint_error.py: the reading of the pose hints against the truth behind the figures of docs/accuracy.md."""
 
 import numpy as np
 import pytest

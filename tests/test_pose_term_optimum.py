@@ -1,4 +1,4 @@
-"""scripts/pose_term_optimum.py: the pose search that the README reads each training term's pose bias from."""
+"""scripts/pose_term_optimum.py: the pose search that docs/accuracy.md reads each training term's pose bias from."""
 
 import math
 

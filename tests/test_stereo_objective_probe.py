@@ -1,4 +1,4 @@
-"""scripts/stereo_objective_probe.py: the stereo objective between a disparity and the truth, as the README reads it."""
+"""scripts/stereo_objective_probe.py: the stereo objective between a disparity and the truth, as docs/accuracy.md reads it."""
 
 import pytest
 import torch

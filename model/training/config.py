@@ -186,12 +186,12 @@ class LossConfig(_Config):
             pose synthesis carry no gradient, so TAPE's terms (``L_pc``, its synthesis, its rigid-flow term)
             train TAPE and, through ``L_pc``, F2FPE's pose (its encoder and pose estimator), but never DepthNet
             or the FFG (beyond the paper, which trains everything jointly). Measured with the ``cpu`` preset,
-            ``l_pc`` 0.1 (README): F2FPE 7.02 % t_err on kitti-like drives against 5.96 % trained jointly and
+            ``l_pc`` 0.1 (docs/accuracy.md): F2FPE 7.02 % t_err on kitti-like drives against 5.96 % trained jointly and
             4.34 % without TAPE; 22.5 % on malaga-like drives against 25.2 and 26.2 %. Off by default.
         pose_depth_detached: the pose syntheses (F2FPE's and TAPE's) read DepthNet's depth without gradient, so
             DepthNet learns from the stereo terms alone and the pose term cannot bend the depth towards the
             pose network's motion (beyond the paper, which trains both on the pose term). The metric scale
-            then comes from the stereo baseline alone. Measured with the ``cpu`` preset, no TAPE, seed 1 (README,
+            then comes from the stereo baseline alone. Measured with the ``cpu`` preset, no TAPE, seed 1 (docs/accuracy.md,
             "DepthNet's depth: the loss or the fit?"): 3.86 % t_err on kitti-like drives against the default's
             3.75 %, and the same DepthNet error by depth range, so the pose term is not what biases DepthNet.
             Off by default.
@@ -207,8 +207,8 @@ class LossConfig(_Config):
             the stereo hint wherever a pixel has one (:func:`model.training.objective.hint_pyramid` at the
             coarser scales) and DepthNet's elsewhere; TAPE's DF-Groups keep DepthNet's (beyond the paper). With
             the renderer's exact depth the pose term's optimum is within 0.004 deg/frame of roll and 0.1 cm of
-            forward step of the truth, with DepthNet's -0.011 and -2.3 cm (README, "Where the default's error
-            is"); the hints are the nearest thing to that depth that the stereo pair alone gives. Needs the
+            forward step of the truth, with DepthNet's -0.011 and -2.3 cm (docs/accuracy.md, "Where the default's
+            error is"); the hints are the nearest thing to that depth that the stereo pair alone gives. Needs the
             batch's hints: the trainer matches its sequences when this is on; fine-tuning turns it off.
         pose_hinted_pixels_only: with ``pose_depth_from_hints``, the pose syntheses and the rigid-flow terms
             leave out the pixels that have no hint and are nearer than the far field (``far_disparity_px``),
@@ -299,7 +299,7 @@ class DataConfig(_Config):
     * ``mirror_keeps_cx``: a mirrored window is shifted by ``round(2 cx - (W - 1))`` pixels, which brings its
       ``cx`` back to within half a pixel of the rig's. Mirroring alone moves it to ``W - 1 - cx`` (6.6 px
       away at the ``cpu`` preset's 96x320 for the kitti-like rig), a cue by which a network with intrinsics
-      channels tells mirrored windows from direct ones (README, "A third hint run").
+      channels tells mirrored windows from direct ones (docs/accuracy.md, "A third hint run").
     * ``shift_px``: every window is also shifted by a random whole number of pixels in ``[-shift_px,
       shift_px]``, so that neither ``cx`` nor the repeated band says which kind a window is.
     """

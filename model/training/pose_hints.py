@@ -1,7 +1,7 @@
 """Pose hints: the classical stereo VO's relative motions as a training target for F2FPE (beyond the paper).
 
 The paper trains F2FPE from photometric terms alone. Their optimum sits where DepthNet's depth puts it, and
-DepthNet's depth errors (README, "DepthNet's depth: the loss or the fit?") bias it: a short step and a roll
+DepthNet's depth errors (docs/accuracy.md, "DepthNet's depth: the loss or the fit?") bias it: a short step and a roll
 that the network learns. The classical estimator (:class:`model.classical.ClassicalStereoVO`) measures each
 training pair's motion from the stereo images alone (KLT tracks, stereo triangulation, PnP), with no ground
 truth and no learned part, far more precisely than the network: on the ten training drives of

@@ -1,8 +1,8 @@
 """Stereo hints: disparities from classical semi-global matching (OpenCV's SGBM) for DepthNet's training.
 
 DepthNet learns its depth from the stereo photometric terms alone, and at the ``cpu`` preset's 96x320 it
-settles on disparities that the objective itself scores worse than the true ones (README, "DepthNet's depth:
-the loss or the fit?"): it is stuck in a poor fit, not misled by the loss. A classical matcher run on the
+settles on disparities that the objective itself scores worse than the true ones (docs/accuracy.md, "DepthNet's
+depth: the loss or the fit?"): it is stuck in a poor fit, not misled by the loss. A classical matcher run on the
 training images at their source resolution reads the kitti-like drives' disparity with a median error under
 0.1 px at 96x320 (against DepthNet's +0.39 px at 20-40 m). Following the idea of Watson et al. 2019 ("Self-
 supervised monocular depth hints"), :func:`model.training.objective.stereo_terms` pulls DepthNet's disparity
