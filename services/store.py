@@ -7,12 +7,18 @@ Disk (``DATA_DIR``, shared by the API and every worker) is the source of truth::
     jobs/<id>/runs/<attempt>/      one staging folder per attempt: out/ (artifacts) and work/ (scratch)
     jobs/<id>/artifacts            symlink to the winning attempt's out/, swapped atomically
     batches/<id>.json              batch records
+    trash/<id>.<token>/            a deleted job's folder, moved out of jobs/ in one rename, then removed
 
 Redis holds what can be rebuilt from disk: sorted-set indexes of job ids by tenant, status and batch
 (scored by creation time), completed idempotency keys and the metric counters. When Redis lost them (a
 flush, a restart without AOF) the marker key is gone and :meth:`JobStore.ensure_indexes` rebuilds everything
 from the records, and sends the queued jobs' tasks again. Cancel flags, attempt leases and worker
 heartbeats are live state only.
+
+Deleting a finished job (:meth:`JobStore.delete`) renames its folder into ``trash/`` under the job's lock, so
+from that moment the job does not exist for any reader; its index entries and its batch membership are
+dropped after, and the folder removed last. A process killed in between leaves the folder in ``trash/``,
+and the next deletion or index rebuild finishes the work (:meth:`JobStore.finish_deletions`).
 
 Records are read from disk (never from a cache), so a restarted API, worker or Redis sees the same job.
 """
@@ -66,6 +72,14 @@ def is_valid_id(value: str) -> bool:
 
 class StoreBusyError(RuntimeError):
     """A per-job lock could not be taken in time (another process holds it)."""
+
+
+class JobActiveError(RuntimeError):
+    """The job is still queued or running, so it cannot be deleted (cancel it first)."""
+
+    def __init__(self, job_id: str, status: str) -> None:
+        super().__init__(f"job {job_id} is {status}")
+        self.status = status
 
 
 class JobRecord(Job):
@@ -145,6 +159,10 @@ class JobStore:
         """``DATA_DIR/batches/<id>.json``."""
         return self.data_dir / "batches" / f"{batch_id}.json"
 
+    def trash_dir(self) -> Path:
+        """Where deleted jobs' folders wait to be removed (same file system as the jobs)."""
+        return self.data_dir / "trash"
+
     def uploads_dir(self) -> Path:
         """Where uploads stream to before they belong to a job (same file system as the jobs)."""
         return self.data_dir / "uploads"
@@ -181,6 +199,21 @@ class JobStore:
         self._write(record)
         self._index(record, previous_status=None)
 
+    def _lock(self, name: str) -> Any:
+        """A Redis lock taken within 10 s (StoreBusyError otherwise). A record update takes milliseconds; the
+        lock expires after 5 s, so a process killed while holding it (kill -9 mid-write) blocks it only briefly."""
+        lock = self.redis.lock(f"{PREFIX}lock:{name}", timeout=5, blocking_timeout=10)
+        if not lock.acquire():
+            raise StoreBusyError(f"{name.replace(':', ' ')} is locked by another process")
+        return lock
+
+    @staticmethod
+    def _release(lock: Any) -> None:
+        try:
+            lock.release()
+        except redis.exceptions.LockError:
+            log.warning("lock %s expired before release", lock.name)
+
     def update(self, job_id: str, change: Callable[[JobRecord], bool | None]) -> JobRecord:
         """Read-modify-write a record under its lock.
 
@@ -188,11 +221,7 @@ class JobStore:
         the record as stored afterwards. Raises KeyError for an unknown job, StoreBusyError when the lock
         cannot be taken within 10 s.
         """
-        # a record update takes milliseconds; the lock expires after 5 s so a process killed while holding it
-        # (kill -9 mid-write) blocks the job only briefly
-        lock = self.redis.lock(f"{PREFIX}lock:job:{job_id}", timeout=5, blocking_timeout=10)
-        if not lock.acquire():
-            raise StoreBusyError(f"job {job_id} is locked by another process")
+        lock = self._lock(f"job:{job_id}")
         try:
             record = self._read(job_id)
             if record is None:
@@ -207,10 +236,66 @@ class JobStore:
                 self._count_finished(record, self.redis)
             return record
         finally:
+            self._release(lock)
+
+    def delete(self, job_id: str) -> JobRecord:
+        """Delete a finished job: its record, its uploaded input and its artifacts; returns the record it had.
+
+        An ``input_uri`` job's input lives outside the store and is left alone, and so is a checkpoint the job
+        registered for its tenant (a copy). Raises KeyError for an unknown job, :class:`JobActiveError` while
+        it is queued or running, StoreBusyError when its lock cannot be taken.
+        """
+        lock = self._lock(f"job:{job_id}")
+        try:
+            record = self._read(job_id) if is_valid_id(job_id) else None
+            if record is None:
+                raise KeyError(job_id)
+            if not record.terminal:
+                raise JobActiveError(job_id, record.status)
+            self.trash_dir().mkdir(parents=True, exist_ok=True)
+            os.replace(self.job_dir(job_id), self.trash_dir() / f"{job_id}.{secrets.token_hex(4)}")
+        finally:
+            self._release(lock)
+        self.finish_deletions()
+        return record
+
+    def finish_deletions(self) -> int:
+        """Complete every deletion in ``trash/``: drop the job from the indexes and from its batch, then remove
+        the folder. Returns how many were finished (more than one only after a process died mid-deletion)."""
+        trash = self.trash_dir()
+        entries = sorted(trash.iterdir()) if trash.is_dir() else []
+        for entry in entries:
+            job_id = entry.name.split(".")[0]
             try:
-                lock.release()
-            except redis.exceptions.LockError:
-                log.warning("lock of job %s expired before release", job_id)
+                record = JobRecord.model_validate_json((entry / "job.json").read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                record = None
+            pipe = self.redis.pipeline()
+            for key in [PREFIX + "idx:all", *(f"{PREFIX}idx:status:{s}" for s in JOB_STATUSES)]:
+                pipe.zrem(key, job_id)
+            if record is not None:
+                for key in self._index_keys(record):
+                    pipe.zrem(key, job_id)
+            pipe.execute()
+            if record is not None and record.batch_id:
+                self._forget_batch_job(record.batch_id, job_id)
+            remove_tree(entry)
+        return len(entries)
+
+    def _forget_batch_job(self, batch_id: str, job_id: str) -> None:
+        """Drop a deleted job from its batch; the batch record goes with its last job."""
+        lock = self._lock(f"batch:{batch_id}")
+        try:
+            batch = self.get_batch(batch_id)
+            if batch is None or job_id not in batch.job_ids:
+                return
+            batch.job_ids = [i for i in batch.job_ids if i != job_id]
+            if batch.job_ids:
+                self.create_batch(batch)
+            else:
+                self.batch_path(batch_id).unlink(missing_ok=True)
+        finally:
+            self._release(lock)
 
     def delete_attempt_dirs(self, job_id: str, keep: str | None = None) -> None:
         """Remove every attempt's staging folder except ``keep`` (the one the artifacts link points to)."""
@@ -280,6 +365,7 @@ class JobStore:
     def rebuild_indexes(self) -> int:
         """Recreate every index, idempotency key and metric counter from the records; returns the job count."""
         started = time.monotonic()
+        self.finish_deletions()
         pipe = self.redis.pipeline(transaction=False)
         for key in self.redis.scan_iter(match=PREFIX + "idx:*", count=1000):
             pipe.delete(key)
@@ -339,7 +425,9 @@ class JobStore:
         records = []
         for job_id in ids:
             record = self._read(job_id)
-            if record is None:
+            if record is None:  # deleted while listing, or a deletion that a killed process left unfinished
+                for index in keys:
+                    self.redis.zrem(index, job_id)
                 continue
             if status is not None and record.status != status:
                 # a stale index entry (a concurrent update raced a rebuild): repair it

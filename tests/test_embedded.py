@@ -85,6 +85,11 @@ def test_cli_submit_wait_status_and_fetch(served, tmp_path):
     names = {p.name for p in (tmp_path / "results").iterdir()}
     assert {"trajectory.kitti.txt", "trajectory.tum", "report.json", "report.html"} <= names
     assert json.loads((tmp_path / "results" / "report.json").read_text())["summary"]["frames"] == 8
+    deleted = runner.invoke(build_app(), ["delete", job_id, *base])
+    assert deleted.exit_code == 0 and f"job {job_id} deleted" in deleted.stdout, deleted.output
+    gone = runner.invoke(build_app(), ["status", job_id, *base])
+    assert gone.exit_code == 2 and "404" in gone.output
+    assert not (data_dir / "jobs" / job_id).exists()
     # a folder is zipped and uploaded
     folder = folder_sequence(tmp_path / "folder-seq", frames=4)
     again = runner.invoke(build_app(), ["submit", str(folder), "--wait", "--params",

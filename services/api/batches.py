@@ -36,7 +36,7 @@ SUBMIT_BODY = {
 
 def job_row(record: JobRecord | None, job_id: str) -> BatchJobRow:
     """A batch table row: the job's status and, once it succeeded, its headline metrics."""
-    if record is None:  # only when a record was deleted by hand
+    if record is None:  # a record deleted by hand, or a deletion a killed process left unfinished
         return BatchJobRow(job_id=job_id, input="?", status="failed",
                            error=ErrorInfo(code="record_missing", message=f"job {job_id} has no record"))
     row = BatchJobRow(job_id=record.id, input=record.input.name, status=record.status, error=record.error)

@@ -1,4 +1,4 @@
-"""``/v1/jobs``: submit, look up, list, cancel, and download artifacts.
+"""``/v1/jobs``: submit, look up, list, cancel, download artifacts, and delete.
 
 A tenant sees only its own jobs: someone else's job id answers 404, exactly like an unknown one.
 """
@@ -8,7 +8,7 @@ from __future__ import annotations
 from typing import Literal
 
 from fastapi import APIRouter, Depends, Query, Request
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse, JSONResponse, Response
 from starlette.concurrency import run_in_threadpool
 
 from api_schemas.jobs import Artifact, ErrorResponse, Job, JobList
@@ -16,7 +16,7 @@ from services.api.auth import current_tenant
 from services.api.errors import ApiError
 from services.api.state import ApiState, get_state
 from services.api.submission import Submission, create_job, submit_idempotently
-from services.store import JobRecord, utc_now
+from services.store import JobActiveError, JobRecord, utc_now
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
@@ -116,7 +116,10 @@ def cancel_job(job_id: str, tenant: str = Depends(current_tenant), state: ApiSta
             record.finished_at = utc_now()
             record.progress.stage = "cancelled"
 
-    record = state.store.update(job_id, change)
+    try:
+        record = state.store.update(job_id, change)
+    except KeyError:  # deleted since the lookup
+        raise ApiError(404, "not_found", f"no job {job_id!r}") from None
     state.store.request_cancel(job_id)
     if was_queued["value"]:
         try:  # belt and braces: the worker also skips a cancelled record
@@ -124,6 +127,23 @@ def cancel_job(job_id: str, tenant: str = Depends(current_tenant), state: ApiSta
         except Exception:
             pass
     return record.public()
+
+
+@router.delete("/{job_id}", status_code=204, response_class=Response,
+               responses={**ERRORS, 409: {"model": ErrorResponse}},
+               summary="Delete a finished job: its record, its uploaded input and its artifacts")
+def delete_job(job_id: str, tenant: str = Depends(current_tenant), state: ApiState = Depends(get_state)) -> Response:
+    """204 once deleted; 409 while the job is queued or running (cancel it first). An input named by
+    ``input_uri`` stays where it is, and a checkpoint the job registered (``finetune.save_as``) stays too."""
+    _job_or_404(state, job_id, tenant)
+    try:
+        state.store.delete(job_id)
+    except KeyError:  # deleted since the lookup
+        raise ApiError(404, "not_found", f"no job {job_id!r}") from None
+    except JobActiveError as exc:
+        raise ApiError(409, "job_active", f"job {job_id} is {exc.status}; cancel it first "
+                       f"(POST /v1/jobs/{job_id}/cancel) and delete it once it is cancelled") from None
+    return Response(status_code=204)
 
 
 @router.get("/{job_id}/artifacts", response_model=list[Artifact], responses=ERRORS,

@@ -12,7 +12,7 @@ import importlib
 import typer
 
 COMMAND_MODULES = [
-    "services.cli.service_cmd",  # serve, submit, status, fetch, cancel, token, demo; bench service
+    "services.cli.service_cmd",  # serve, submit, status, fetch, cancel, delete, token, demo; bench service
     "services.cli.run_cmd",  # run
     "services.cli.eval_cmd",  # eval
     "services.cli.synth_cmd",  # synth; bench synth

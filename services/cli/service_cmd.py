@@ -230,6 +230,18 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
             job = _call(client.cancel, job_id)
         typer.echo(f"job {job['id']} {job['status']}{' (stopping)' if job['status'] == 'running' else ''}")
 
+    @app.command("delete")
+    def delete(
+        job_ids: list[str] = typer.Argument(..., help="ids of finished jobs"),
+        url: str = typer.Option(None, "--url", help=URL_HELP),
+        token: str = typer.Option(None, "--token", help=TOKEN_HELP),
+    ) -> None:
+        """Delete finished jobs: record, uploaded input and artifacts (an input_uri's file stays)."""
+        with _client(url, token) as client:
+            for job_id in job_ids:
+                _call(client.delete, job_id)
+                typer.echo(f"job {job_id} deleted")
+
     token_app = typer.Typer(help="API tokens (stored hashed in the data dir).", no_args_is_help=True)
     app.add_typer(token_app, name="token")
 
