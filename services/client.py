@@ -136,6 +136,10 @@ class ServiceClient:
         """Delete a finished job with its uploaded input and artifacts (409 while it is queued or running)."""
         self._check(self.http.delete(f"/v1/jobs/{job_id}"))
 
+    def delete_batch(self, batch_id: str) -> None:
+        """Delete a finished batch and all its jobs (409 while any of them is queued or running)."""
+        self._check(self.http.delete(f"/v1/batches/{batch_id}"))
+
     def wait(self, job_id: str, *, on_update: Callable[[dict], None] | None = None, poll_s: float = 0.5,
              timeout_s: float | None = None) -> dict:
         """Poll until the job is succeeded, failed or cancelled; returns the final record."""

@@ -79,6 +79,7 @@ class JobActiveError(RuntimeError):
 
     def __init__(self, job_id: str, status: str) -> None:
         super().__init__(f"job {job_id} is {status}")
+        self.job_id = job_id
         self.status = status
 
 
@@ -258,6 +259,29 @@ class JobStore:
             self._release(lock)
         self.finish_deletions()
         return record
+
+    def delete_batch(self, batch_id: str) -> list[str]:
+        """Delete a batch whose jobs have all finished, with every job (as :meth:`delete`); returns their ids.
+
+        Raises KeyError for an unknown batch and :class:`JobActiveError` (naming the first job still queued
+        or running) before anything is deleted.
+        """
+        batch = self.get_batch(batch_id)
+        if batch is None:
+            raise KeyError(batch_id)
+        for job_id in batch.job_ids:
+            record = self.get(job_id)
+            if record is not None and not record.terminal:
+                raise JobActiveError(job_id, record.status)
+        deleted = []
+        for job_id in batch.job_ids:
+            try:
+                self.delete(job_id)
+            except KeyError:  # gone already
+                continue
+            deleted.append(job_id)
+        self.batch_path(batch_id).unlink(missing_ok=True)  # also when its jobs were removed by hand
+        return deleted
 
     def finish_deletions(self) -> int:
         """Complete every deletion in ``trash/``: drop the job from the indexes and from its batch, then remove

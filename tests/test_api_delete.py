@@ -109,3 +109,23 @@ def test_a_deletion_cut_short_after_the_rename_is_finished_later(api, thread_wor
     assert not any(trash.iterdir())
     assert store.redis.zscore("tgvo:idx:status:succeeded", ids[0]) is None
     assert client.get("/v1/jobs").json()["total"] == 0
+
+
+def test_a_batch_is_deleted_whole_once_every_job_has_finished(api, thread_worker, service_settings, input_root):
+    client, stranger = api.client(tenant="batch-remover"), api.client(tenant="batch-stranger")
+    folders = [folder_sequence(input_root / "delete-whole-500", frames=500, size=(96, 320), seed=5),
+               folder_sequence(input_root / "delete-whole-4", frames=4)]
+    batch = client.post("/v1/batches", json={"input_uris": [str(f) for f in folders], "params": SMALL}).json()
+    long_job, short_job = batch["job_ids"]
+    wait_record(service_settings.resolved_data_dir, long_job, lambda r: r["status"] == "running")
+    refused = client.delete(f"/v1/batches/{batch['id']}")
+    assert refused.status_code == 409 and long_job in refused.json()["error"]["message"]
+    assert [client.get(f"/v1/jobs/{i}").status_code for i in batch["job_ids"]] == [200, 200]  # nothing deleted
+    assert client.post(f"/v1/jobs/{long_job}/cancel").status_code == 202
+    assert [wait_job(client, i)["status"] for i in batch["job_ids"]] == ["cancelled", "succeeded"]
+    assert stranger.delete(f"/v1/batches/{batch['id']}").status_code == 404
+    assert client.delete(f"/v1/batches/{batch['id']}").status_code == 204
+    assert client.get(f"/v1/batches/{batch['id']}").status_code == 404
+    assert [client.get(f"/v1/jobs/{i}").status_code for i in batch["job_ids"]] == [404, 404]
+    assert not any((service_settings.resolved_data_dir / "jobs" / i).exists() for i in batch["job_ids"])
+    assert client.delete(f"/v1/batches/{batch['id']}").status_code == 404

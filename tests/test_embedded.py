@@ -90,6 +90,19 @@ def test_cli_submit_wait_status_and_fetch(served, tmp_path):
     gone = runner.invoke(build_app(), ["status", job_id, *base])
     assert gone.exit_code == 2 and "404" in gone.output
     assert not (data_dir / "jobs" / job_id).exists()
+    # a batch goes whole with --batch, once its jobs have finished
+    archives = [sequence_zip(tmp_path, frames=4, seed=n) for n in (1, 2)]
+    batch = httpx.post(url + "/v1/batches", headers={"Authorization": f"Bearer {token}"},
+                       files=[("file", (a.name, a.read_bytes(), "application/zip")) for a in archives],
+                       data={"params": '{"outputs": {"mcap": false, "html": false, "plots": false}}'}).json()
+    deadline = time.monotonic() + 60
+    while httpx.get(f"{url}/v1/batches/{batch['id']}", headers={"Authorization": f"Bearer {token}"}).json()[
+            "finished"] is False:
+        assert time.monotonic() < deadline, "the batch never finished"
+        time.sleep(0.2)
+    removed = runner.invoke(build_app(), ["delete", "--batch", batch["id"], *base])
+    assert removed.exit_code == 0 and f"batch {batch['id']} deleted" in removed.stdout, removed.output
+    assert not any((data_dir / "jobs" / i).exists() for i in batch["job_ids"])
     # a folder is zipped and uploaded
     folder = folder_sequence(tmp_path / "folder-seq", frames=4)
     again = runner.invoke(build_app(), ["submit", str(folder), "--wait", "--params",

@@ -232,15 +232,17 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
     @app.command("delete")
     def delete(
-        job_ids: list[str] = typer.Argument(..., help="ids of finished jobs"),
+        ids: list[str] = typer.Argument(..., help="ids of finished jobs (of batches with --batch)"),
+        batch: bool = typer.Option(False, "--batch", help="the ids are batches: delete each with all its jobs"),
         url: str = typer.Option(None, "--url", help=URL_HELP),
         token: str = typer.Option(None, "--token", help=TOKEN_HELP),
     ) -> None:
         """Delete finished jobs: record, uploaded input and artifacts (an input_uri's file stays)."""
+        kind = "batch" if batch else "job"
         with _client(url, token) as client:
-            for job_id in job_ids:
-                _call(client.delete, job_id)
-                typer.echo(f"job {job_id} deleted")
+            for object_id in ids:
+                _call(client.delete_batch if batch else client.delete, object_id)
+                typer.echo(f"{kind} {object_id} deleted")
 
     token_app = typer.Typer(help="API tokens (stored hashed in the data dir).", no_args_is_help=True)
     app.add_typer(token_app, name="token")
