@@ -8,10 +8,10 @@ from fastapi.responses import JSONResponse, Response
 from api_schemas.batches import Batch, BatchJobRow
 from api_schemas.jobs import JOB_STATUSES, TERMINAL_STATUSES, ErrorInfo, ErrorResponse
 from services.api.auth import current_tenant
-from services.api.errors import ApiError
+from services.api.errors import ApiError, deletion_response
 from services.api.state import ApiState, get_state
 from services.api.submission import Submission, create_job, submit_idempotently
-from services.store import BatchRecord, JobActiveError, JobRecord, new_id, utc_now
+from services.store import BatchRecord, JobRecord, new_id, utc_now
 
 router = APIRouter(prefix="/v1/batches", tags=["batches"])
 
@@ -109,11 +109,6 @@ def delete_batch(batch_id: str, tenant: str = Depends(current_tenant),
     """204 once deleted; 409, with nothing deleted, while any of its jobs is queued or running."""
     if state.store.get_batch(batch_id, tenant) is None:
         raise ApiError(404, "not_found", f"no batch {batch_id!r}")
-    try:
-        state.store.delete_batch(batch_id)
-    except KeyError:  # deleted since the lookup
-        raise ApiError(404, "not_found", f"no batch {batch_id!r}") from None
-    except JobActiveError as exc:
-        raise ApiError(409, "job_active", f"job {exc.job_id} of batch {batch_id} is {exc.status}; nothing was "
-                       "deleted: cancel its unfinished jobs or wait for them, then delete the batch") from None
-    return Response(status_code=204)
+    return deletion_response(lambda: state.store.delete_batch(batch_id), not_found=f"no batch {batch_id!r}",
+                             when_active=lambda exc: f"job {exc.job_id} of batch {batch_id} is {exc.status}; "
+                             "nothing was deleted: cancel its unfinished jobs or wait for them, then delete the batch")

@@ -8,15 +8,16 @@ Starlette's HTTP errors, :class:`~model.errors.InputError` (422), an unreachable
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 
 import redis
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from model.errors import InputError
-from services.store import StoreBusyError
+from services.store import JobActiveError, StoreBusyError
 
 log = logging.getLogger(__name__)
 
@@ -40,6 +41,19 @@ class ApiError(Exception):
 def error_response(status: int, code: str, message: str, headers: dict[str, str] | None = None) -> JSONResponse:
     """The JSON error body with its status."""
     return JSONResponse({"error": {"code": code, "message": message}}, status_code=status, headers=headers)
+
+
+def deletion_response(delete: Callable[[], object], *, not_found: str,
+                      when_active: Callable[[JobActiveError], str]) -> Response:
+    """Run a store deletion and answer 204: a KeyError (gone since the route's lookup) is a 404 with
+    ``not_found``, a :class:`JobActiveError` a 409 with ``when_active(error)``."""
+    try:
+        delete()
+    except KeyError:
+        raise ApiError(404, "not_found", not_found) from None
+    except JobActiveError as exc:
+        raise ApiError(409, "job_active", when_active(exc)) from None
+    return Response(status_code=204)
 
 
 def describe_validation_errors(errors: list[dict], prefix: str = "") -> str:

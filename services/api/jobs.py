@@ -13,10 +13,10 @@ from starlette.concurrency import run_in_threadpool
 
 from api_schemas.jobs import Artifact, ErrorResponse, Job, JobList
 from services.api.auth import current_tenant
-from services.api.errors import ApiError
+from services.api.errors import ApiError, deletion_response
 from services.api.state import ApiState, get_state
 from services.api.submission import Submission, create_job, submit_idempotently
-from services.store import JobActiveError, JobRecord, utc_now
+from services.store import JobRecord, utc_now
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
@@ -136,14 +136,9 @@ def delete_job(job_id: str, tenant: str = Depends(current_tenant), state: ApiSta
     """204 once deleted; 409 while the job is queued or running (cancel it first). An input named by
     ``input_uri`` stays where it is, and a checkpoint the job registered (``finetune.save_as``) stays too."""
     _job_or_404(state, job_id, tenant)
-    try:
-        state.store.delete(job_id)
-    except KeyError:  # deleted since the lookup
-        raise ApiError(404, "not_found", f"no job {job_id!r}") from None
-    except JobActiveError as exc:
-        raise ApiError(409, "job_active", f"job {job_id} is {exc.status}; cancel it first "
-                       f"(POST /v1/jobs/{job_id}/cancel) and delete it once it is cancelled") from None
-    return Response(status_code=204)
+    return deletion_response(lambda: state.store.delete(job_id), not_found=f"no job {job_id!r}",
+                             when_active=lambda exc: f"job {job_id} is {exc.status}; cancel it first "
+                             f"(POST /v1/jobs/{job_id}/cancel) and delete it once it is cancelled")
 
 
 @router.get("/{job_id}/artifacts", response_model=list[Artifact], responses=ERRORS,
