@@ -2,7 +2,7 @@
 
 ``POST /v1/batches`` creates one job per input (every job carries the batch's id); ``GET /v1/batches/{id}``
 counts the jobs per status and tabulates each job's headline metrics, so a fleet of logs can be compared
-in one answer.
+in one answer; ``GET /v1/batches`` lists a tenant's batches, newest first, with their counts.
 """
 
 from __future__ import annotations
@@ -52,3 +52,21 @@ class Batch(BaseModel):
     counts: dict[str, int] = Field(description="jobs per status: queued, running, succeeded, failed, cancelled")
     finished: bool = Field(description="true when every job reached succeeded, failed or cancelled")
     jobs: list[BatchJobRow] = Field(description="one row per job, in submission order")
+
+
+class BatchSummary(BaseModel):
+    """A batch in a listing: its jobs counted per status, without the per-job table."""
+
+    id: str
+    created_at: datetime
+    jobs: int = Field(ge=0, description="jobs in the batch")
+    counts: dict[str, int] = Field(description="jobs per status: queued, running, succeeded, failed, cancelled")
+    finished: bool = Field(description="true when every job reached succeeded, failed or cancelled")
+
+
+class BatchList(BaseModel):
+    """One page of a tenant's batches, newest first."""
+
+    items: list[BatchSummary]
+    total: int = Field(ge=0, description="the tenant's batches")
+    next_cursor: str | None = Field(None, description="pass as ?cursor= for the next page; null on the last")

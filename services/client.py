@@ -128,6 +128,11 @@ class ServiceClient:
         """The batch with counts and rows."""
         return self._check(self.http.get(f"/v1/batches/{batch_id}")).json()
 
+    def batches(self, *, limit: int = 20, cursor: str | None = None) -> dict:
+        """One page of this tenant's batches, newest first (``items``, ``total``, ``next_cursor``)."""
+        query = {"limit": limit, **({"cursor": cursor} if cursor is not None else {})}
+        return self._check(self.http.get("/v1/batches", params=query)).json()
+
     def cancel(self, job_id: str) -> dict:
         """Cancel a queued or running job."""
         return self._check(self.http.post(f"/v1/jobs/{job_id}/cancel")).json()

@@ -9,8 +9,8 @@ Disk (``DATA_DIR``, shared by the API and every worker) is the source of truth::
     batches/<id>.json              batch records
     trash/<id>.<token>/            a deleted job's folder, moved out of jobs/ in one rename, then removed
 
-Redis holds what can be rebuilt from disk: sorted-set indexes of job ids by tenant, status and batch
-(scored by creation time), completed idempotency keys and the metric counters. When Redis lost them (a
+Redis holds what can be rebuilt from disk: sorted-set indexes of job ids by tenant, status and batch, and
+of batch ids by tenant (scored by creation time), completed idempotency keys and the metric counters. When Redis lost them (a
 flush, a restart without AOF) the marker key is gone and :meth:`JobStore.ensure_indexes` rebuilds everything
 from the records, and sends the queued jobs' tasks again. Cancel flags, attempt leases and worker
 heartbeats are live state only.
@@ -50,7 +50,7 @@ log = logging.getLogger(__name__)
 
 ID_PATTERN = re.compile(r"^[0-9a-f]{32}$")
 PREFIX = "tgvo:"
-INDEX_MARKER = PREFIX + "indexes:v1"
+INDEX_MARKER = PREFIX + "indexes:v2"  # v2: batches are indexed too
 DURATION_BUCKETS_S: tuple[float, ...] = (1, 5, 10, 30, 60, 300, 900, 1800, 3600, 10800, 21600)
 IDEMPOTENCY_IN_FLIGHT_TTL_S = 3600
 
@@ -280,7 +280,7 @@ class JobStore:
             except KeyError:  # gone already
                 continue
             deleted.append(job_id)
-        self.batch_path(batch_id).unlink(missing_ok=True)  # also when its jobs were removed by hand
+        self._remove_batch(batch)  # also when its jobs were removed by hand
         return deleted
 
     def finish_deletions(self) -> int:
@@ -315,9 +315,9 @@ class JobStore:
                 return
             batch.job_ids = [i for i in batch.job_ids if i != job_id]
             if batch.job_ids:
-                self.create_batch(batch)
+                self._write_batch(batch)
             else:
-                self.batch_path(batch_id).unlink(missing_ok=True)
+                self._remove_batch(batch)
         finally:
             self._release(lock)
 
@@ -408,6 +408,7 @@ class JobStore:
             if count % 500 == 0:
                 pipe.execute()
         for batch in self._iter_batches():
+            pipe.zadd(self._batch_index(batch.tenant), {batch.id: batch.created_at.timestamp()})
             if batch.idempotency_key and batch.fingerprint:
                 ttl = int(self.settings.idempotency_ttl_s - (utc_now() - batch.created_at).total_seconds())
                 if ttl > 0:
@@ -470,9 +471,37 @@ class JobStore:
 
     # ------------------------------------------------------------------------------------------ batches
 
+    @staticmethod
+    def _batch_index(tenant: str) -> str:
+        return f"{PREFIX}idx:batches:{tenant}"
+
     def create_batch(self, batch: BatchRecord) -> None:
-        """Store a batch record (its jobs are created separately, each with ``batch_id``)."""
+        """Store a batch record and index it (its jobs are created separately, each with ``batch_id``)."""
+        self.ensure_indexes()
+        self._write_batch(batch)
+        self.redis.zadd(self._batch_index(batch.tenant), {batch.id: batch.created_at.timestamp()})
+
+    def _write_batch(self, batch: BatchRecord) -> None:
         atomic_write_text(self.batch_path(batch.id), batch.model_dump_json(indent=1))
+
+    def _remove_batch(self, batch: BatchRecord) -> None:
+        self.batch_path(batch.id).unlink(missing_ok=True)
+        self.redis.zrem(self._batch_index(batch.tenant), batch.id)
+
+    def list_batches(self, tenant: str, *, offset: int = 0, limit: int = 50) -> tuple[list[BatchRecord], int]:
+        """The tenant's batches, newest first: (one page of records, total)."""
+        self.ensure_indexes()
+        key = self._batch_index(tenant)
+        total = int(self.redis.zcard(key))
+        batches = []
+        for raw in self.redis.zrevrange(key, offset, offset + limit - 1):
+            batch_id = raw.decode() if isinstance(raw, bytes) else raw
+            batch = self.get_batch(batch_id, tenant)
+            if batch is None:  # removed by a deletion that a killed process left half done
+                self.redis.zrem(key, batch_id)
+                continue
+            batches.append(batch)
+        return batches, total
 
     def get_batch(self, batch_id: str, tenant: str | None = None) -> BatchRecord | None:
         """The batch when it exists and belongs to ``tenant`` (None: any tenant)."""

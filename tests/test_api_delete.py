@@ -86,6 +86,7 @@ def test_a_deleted_job_leaves_its_batch_and_the_last_one_takes_the_batch(api, th
     assert client.get("/v1/jobs", params={"batch_id": batch["id"]}).json()["total"] == 1
     assert client.delete(f"/v1/jobs/{second}").status_code == 204
     assert client.get(f"/v1/batches/{batch['id']}").status_code == 404
+    assert client.get("/v1/batches").json()["total"] == 0
 
 
 def test_a_deletion_cut_short_after_the_rename_is_finished_later(api, thread_worker, service_settings, input_root):
@@ -127,5 +128,6 @@ def test_a_batch_is_deleted_whole_once_every_job_has_finished(api, thread_worker
     assert client.delete(f"/v1/batches/{batch['id']}").status_code == 204
     assert client.get(f"/v1/batches/{batch['id']}").status_code == 404
     assert [client.get(f"/v1/jobs/{i}").status_code for i in batch["job_ids"]] == [404, 404]
+    assert client.get("/v1/batches").json()["total"] == 0
     assert not any((service_settings.resolved_data_dir / "jobs" / i).exists() for i in batch["job_ids"])
     assert client.delete(f"/v1/batches/{batch['id']}").status_code == 404

@@ -105,3 +105,38 @@ def test_a_batch_is_all_or_nothing(api, input_root, tmp_path):
     other = api.client(tenant="batch-outsider")
     created = client.post("/v1/batches", json={"input_uris": [str(inside)], "params": SMALL}).json()
     assert other.get(f"/v1/batches/{created['id']}").status_code == 404
+
+
+def test_batches_are_listed_newest_first_and_survive_an_index_rebuild(api, isolated_settings):
+    # no worker consumes isolated_settings' queue: the jobs stay queued, which is all a listing needs
+    lister_api = type(api)(isolated_settings)
+    try:
+        client = lister_api.client()
+        folder = folder_sequence(isolated_settings.input_roots[0] / "listed", frames=2)
+        ids = [client.post("/v1/batches", json={"input_uris": [str(folder)] * n, "params": SMALL}).json()["id"]
+               for n in (1, 2, 3)]
+        page = client.get("/v1/batches", params={"limit": 2}).json()
+        assert page["total"] == 3 and page["next_cursor"] == "2"
+        assert [b["id"] for b in page["items"]] == ids[:0:-1]  # newest first
+        assert [(b["jobs"], b["counts"]["queued"], b["finished"]) for b in page["items"]] == [(3, 3, False),
+                                                                                            (2, 2, False)]
+        rest = client.get("/v1/batches", params={"limit": 2, "cursor": "2"}).json()
+        assert [b["id"] for b in rest["items"]] == ids[:1] and rest["next_cursor"] is None
+        assert client.get("/v1/batches", params={"cursor": "x"}).status_code == 422
+        # Redis loses its indexes: the listing is rebuilt from the batch records on disk
+        import redis
+
+        r = redis.Redis.from_url(isolated_settings.redis_url)
+        r.delete(*r.keys("tgvo:idx:*"), "tgvo:indexes:v2")
+        again = client.get("/v1/batches", params={"limit": 10}).json()
+        assert [b["id"] for b in again["items"]] == ids[::-1] and again["total"] == 3
+    finally:
+        lister_api.close()
+
+
+def test_another_tenant_lists_none_of_these_batches(api, input_root):
+    owner, stranger = api.client(tenant="batch-owner-listed"), api.client(tenant="batch-stranger-listed")
+    folder = folder_sequence(input_root / "listed-owner", frames=2)
+    created = owner.post("/v1/batches", json={"input_uris": [str(folder)], "params": SMALL}).json()
+    assert [b["id"] for b in owner.get("/v1/batches").json()["items"]] == [created["id"]]
+    assert stranger.get("/v1/batches").json() == {"items": [], "total": 0, "next_cursor": None}

@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import JSONResponse, Response
 
-from api_schemas.batches import Batch, BatchJobRow
+from api_schemas.batches import Batch, BatchJobRow, BatchList, BatchSummary
 from api_schemas.jobs import JOB_STATUSES, TERMINAL_STATUSES, ErrorInfo, ErrorResponse
 from services.api.auth import current_tenant
 from services.api.errors import ApiError, deletion_response
@@ -65,6 +65,13 @@ def batch_view(state: ApiState, batch: BatchRecord) -> Batch:
                  finished=all(row.status in TERMINAL_STATUSES for row in rows), jobs=rows)
 
 
+def batch_summary(state: ApiState, batch: BatchRecord) -> BatchSummary:
+    """The batch's listing line: its jobs counted per status."""
+    view = batch_view(state, batch)
+    return BatchSummary(id=view.id, created_at=view.created_at, jobs=len(view.job_ids), counts=view.counts,
+                        finished=view.finished)
+
+
 @router.post("", status_code=202, response_model=Batch, openapi_extra={"requestBody": SUBMIT_BODY},
              responses={c: {"model": ErrorResponse} for c in (400, 401, 403, 409, 413, 415, 422, 503)},
              summary="Submit a batch: several uploads or input URIs sharing one params")
@@ -90,6 +97,19 @@ async def submit_batch(request: Request, tenant: str = Depends(current_tenant),
     if replayed:
         headers["Idempotent-Replayed"] = "true"
     return JSONResponse(view.model_dump(mode="json"), status_code=202, headers=headers)
+
+
+@router.get("", response_model=BatchList, responses={401: {"model": ErrorResponse}},
+            summary="List this tenant's batches, newest first, with their jobs counted per status")
+def list_batches(limit: int = Query(20, ge=1, le=200), cursor: str | None = Query(None, max_length=20),
+                 tenant: str = Depends(current_tenant), state: ApiState = Depends(get_state)) -> BatchList:
+    """Page with ``limit`` and the returned ``next_cursor``; ``GET /v1/batches/{id}`` has a batch's table."""
+    if cursor is not None and not cursor.isdigit():
+        raise ApiError(422, "invalid_request", "cursor must be a value returned as next_cursor")
+    offset = int(cursor or 0)
+    batches, total = state.store.list_batches(tenant, offset=offset, limit=limit)
+    return BatchList(items=[batch_summary(state, b) for b in batches], total=total,
+                     next_cursor=str(offset + limit) if offset + limit < total else None)
 
 
 @router.get("/{batch_id}", response_model=Batch, responses={c: {"model": ErrorResponse} for c in (401, 404)},
