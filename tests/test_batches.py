@@ -126,8 +126,10 @@ def test_batches_are_listed_newest_first_and_survive_an_index_rebuild(api, isola
         # Redis loses its indexes: the listing is rebuilt from the batch records on disk
         import redis
 
+        from services.store import INDEX_MARKER
+
         r = redis.Redis.from_url(isolated_settings.redis_url)
-        r.delete(*r.keys("tgvo:idx:*"), "tgvo:indexes:v2")
+        r.delete(*r.keys("tgvo:idx:*"), INDEX_MARKER)
         again = client.get("/v1/batches", params={"limit": 10}).json()
         assert [b["id"] for b in again["items"]] == ids[::-1] and again["total"] == 3
     finally:
