@@ -131,3 +131,15 @@ def test_a_batch_is_deleted_whole_once_every_job_has_finished(api, thread_worker
     assert client.get("/v1/batches").json()["total"] == 0
     assert not any((service_settings.resolved_data_dir / "jobs" / i).exists() for i in batch["job_ids"])
     assert client.delete(f"/v1/batches/{batch['id']}").status_code == 404
+
+
+def test_replaying_the_key_of_a_deleted_job_says_so(api, thread_worker, input_root):
+    client = api.client(tenant="replayer-of-deleted")
+    folder = folder_sequence(input_root / "delete-replay-seq", frames=4)
+    body = {"input_uri": str(folder), "params": SMALL}
+    job = client.post("/v1/jobs", json=body, headers={"Idempotency-Key": "once"}).json()
+    assert wait_job(client, job["id"])["status"] == "succeeded"
+    assert client.delete(f"/v1/jobs/{job['id']}").status_code == 204
+    replay = client.post("/v1/jobs", json=body, headers={"Idempotency-Key": "once"})
+    assert replay.status_code == 422 and "deleted" in replay.json()["error"]["message"]
+    assert client.get("/v1/jobs").json()["total"] == 0  # the replay created nothing
