@@ -170,6 +170,7 @@ def test_list_filters_by_status_and_pages(api, thread_worker, input_root):
     assert client.get("/v1/jobs", params={"status": "failed"}).json()["total"] == 0
     assert client.get("/v1/jobs", params={"status": "bogus"}).status_code == 422
     assert client.get("/v1/jobs", params={"cursor": "abc"}).status_code == 422
+    assert client.get("/v1/jobs", params={"cursor": "\u00b9"}).status_code == 422  # a digit to isdigit(), not to int()
 
 
 def test_cancel_a_running_job_then_cancel_again_is_409(api, thread_worker, service_settings, long_folder):

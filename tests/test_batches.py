@@ -123,6 +123,7 @@ def test_batches_are_listed_newest_first_and_survive_an_index_rebuild(api, isola
         rest = client.get("/v1/batches", params={"limit": 2, "cursor": "2"}).json()
         assert [b["id"] for b in rest["items"]] == ids[:1] and rest["next_cursor"] is None
         assert client.get("/v1/batches", params={"cursor": "x"}).status_code == 422
+        assert client.get("/v1/batches", params={"cursor": "\u00b9"}).status_code == 422  # isdigit() says yes
         # Redis loses its indexes: the listing is rebuilt from the batch records on disk
         import redis
 

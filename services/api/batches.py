@@ -9,6 +9,7 @@ from api_schemas.batches import Batch, BatchJobRow, BatchList, BatchSummary
 from api_schemas.jobs import JOB_STATUSES, TERMINAL_STATUSES, ErrorInfo, ErrorResponse
 from services.api.auth import current_tenant
 from services.api.errors import ApiError, deletion_response
+from services.api.paging import cursor_offset, next_cursor
 from services.api.state import ApiState, get_state
 from services.api.submission import Submission, create_job, submit_idempotently
 from services.store import BatchRecord, JobRecord, new_id, utc_now
@@ -104,12 +105,10 @@ async def submit_batch(request: Request, tenant: str = Depends(current_tenant),
 def list_batches(limit: int = Query(20, ge=1, le=200), cursor: str | None = Query(None, max_length=20),
                  tenant: str = Depends(current_tenant), state: ApiState = Depends(get_state)) -> BatchList:
     """Page with ``limit`` and the returned ``next_cursor``; ``GET /v1/batches/{id}`` has a batch's table."""
-    if cursor is not None and not cursor.isdigit():
-        raise ApiError(422, "invalid_request", "cursor must be a value returned as next_cursor")
-    offset = int(cursor or 0)
+    offset = cursor_offset(cursor)
     batches, total = state.store.list_batches(tenant, offset=offset, limit=limit)
     return BatchList(items=[batch_summary(state, b) for b in batches], total=total,
-                     next_cursor=str(offset + limit) if offset + limit < total else None)
+                     next_cursor=next_cursor(offset, limit, total))
 
 
 @router.get("/{batch_id}", response_model=Batch, responses={c: {"model": ErrorResponse} for c in (401, 404)},

@@ -14,6 +14,7 @@ from starlette.concurrency import run_in_threadpool
 from api_schemas.jobs import Artifact, ErrorResponse, Job, JobList
 from services.api.auth import current_tenant
 from services.api.errors import ApiError, deletion_response
+from services.api.paging import cursor_offset, next_cursor
 from services.api.state import ApiState, get_state
 from services.api.submission import Submission, create_job, submit_idempotently
 from services.store import JobRecord, utc_now
@@ -83,15 +84,9 @@ def list_jobs(status: Literal["queued", "running", "succeeded", "failed", "cance
               limit: int = Query(50, ge=1, le=500), cursor: str | None = Query(None, max_length=20),
               tenant: str = Depends(current_tenant), state: ApiState = Depends(get_state)) -> JobList:
     """Filter by ``status`` and ``batch_id``; page with ``limit`` and the returned ``next_cursor``."""
-    offset = 0
-    if cursor is not None:
-        if not cursor.isdigit():
-            raise ApiError(422, "invalid_request", "cursor must be a value returned as next_cursor")
-        offset = int(cursor)
+    offset = cursor_offset(cursor)
     records, total = state.store.list(tenant=tenant, status=status, batch_id=batch_id, offset=offset, limit=limit)
-    next_offset = offset + limit
-    return JobList(items=[r.public() for r in records], total=total,
-                   next_cursor=str(next_offset) if next_offset < total else None)
+    return JobList(items=[r.public() for r in records], total=total, next_cursor=next_cursor(offset, limit, total))
 
 
 @router.get("/{job_id}", response_model=Job, responses=ERRORS, summary="One job: status, progress, results")
