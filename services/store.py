@@ -174,8 +174,12 @@ class JobStore:
         atomic_write_text(self.record_path(record.id), record.model_dump_json(indent=1))
 
     def _read(self, job_id: str) -> JobRecord | None:
+        return self._read_file(self.record_path(job_id))
+
+    @staticmethod
+    def _read_file(path: Path) -> JobRecord | None:
         try:
-            text = self.record_path(job_id).read_text(encoding="utf-8")
+            text = path.read_text(encoding="utf-8")
         except FileNotFoundError:
             return None
         return JobRecord.model_validate_json(text)
@@ -260,8 +264,8 @@ class JobStore:
         self.finish_deletions()
         return record
 
-    def delete_batch(self, batch_id: str) -> list[str]:
-        """Delete a batch whose jobs have all finished, with every job (as :meth:`delete`); returns their ids.
+    def delete_batch(self, batch_id: str) -> None:
+        """Delete a batch whose jobs have all finished, with every job (as :meth:`delete`).
 
         Raises KeyError for an unknown batch and :class:`JobActiveError` (naming the first job still queued
         or running) before anything is deleted.
@@ -273,15 +277,12 @@ class JobStore:
             record = self.get(job_id)
             if record is not None and not record.terminal:
                 raise JobActiveError(job_id, record.status)
-        deleted = []
         for job_id in batch.job_ids:
             try:
                 self.delete(job_id)
             except KeyError:  # gone already
-                continue
-            deleted.append(job_id)
+                pass
         self._remove_batch(batch)  # also when its jobs were removed by hand
-        return deleted
 
     def finish_deletions(self) -> int:
         """Complete every deletion in ``trash/``: drop the job from the indexes and from its batch, then remove
@@ -291,15 +292,15 @@ class JobStore:
         for entry in entries:
             job_id = entry.name.split(".")[0]
             try:
-                record = JobRecord.model_validate_json((entry / "job.json").read_text(encoding="utf-8"))
+                record = self._read_file(entry / "job.json")
             except (OSError, ValueError):
                 record = None
+            # every status index (a stale entry may sit in another one), and the record's own indexes
+            keys = [f"{PREFIX}idx:status:{s}" for s in JOB_STATUSES]
+            keys += self._index_keys(record) if record is not None else [PREFIX + "idx:all"]
             pipe = self.redis.pipeline()
-            for key in [PREFIX + "idx:all", *(f"{PREFIX}idx:status:{s}" for s in JOB_STATUSES)]:
+            for key in keys:
                 pipe.zrem(key, job_id)
-            if record is not None:
-                for key in self._index_keys(record):
-                    pipe.zrem(key, job_id)
             pipe.execute()
             if record is not None and record.batch_id:
                 self._forget_batch_job(record.batch_id, job_id)
