@@ -137,6 +137,10 @@ class ServiceClient:
         """Cancel a queued or running job."""
         return self._check(self.http.post(f"/v1/jobs/{job_id}/cancel")).json()
 
+    def cancel_batch(self, batch_id: str) -> dict:
+        """Cancel every queued or running job of a batch; returns the batch."""
+        return self._check(self.http.post(f"/v1/batches/{batch_id}/cancel")).json()
+
     def delete(self, job_id: str) -> None:
         """Delete a finished job with its uploaded input and artifacts (409 while it is queued or running)."""
         self._check(self.http.delete(f"/v1/jobs/{job_id}"))

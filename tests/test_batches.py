@@ -6,7 +6,7 @@ import json
 import time
 
 from services.store import JobStore
-from tests.service_helpers import wait_job
+from tests.service_helpers import wait_job, wait_record
 from tests.service_inputs import folder_sequence, sequence_zip
 
 SMALL = {"estimator": "classical", "outputs": {"mcap": False, "html": False, "plots": False}}
@@ -143,3 +143,33 @@ def test_another_tenant_lists_none_of_these_batches(api, input_root):
     created = owner.post("/v1/batches", json={"input_uris": [str(folder)], "params": SMALL}).json()
     assert [b["id"] for b in owner.get("/v1/batches").json()["items"]] == [created["id"]]
     assert stranger.get("/v1/batches").json() == {"items": [], "total": 0, "next_cursor": None}
+
+
+def test_cancelling_a_batch_stops_its_unfinished_jobs_and_keeps_the_finished_one(api, thread_worker,
+                                                                                 service_settings, input_root):
+    client, stranger = api.client(tenant="batch-canceller"), api.client(tenant="batch-cancel-stranger")
+    folders = [folder_sequence(input_root / "cancel-batch-4", frames=4),
+               folder_sequence(input_root / "cancel-batch-500a", frames=500, size=(96, 320), seed=5),
+               folder_sequence(input_root / "cancel-batch-500b", frames=500, size=(96, 320), seed=6)]
+    batch = client.post("/v1/batches", json={"input_uris": [str(f) for f in folders], "params": SMALL}).json()
+    done, running, queued = batch["job_ids"]  # one solo worker takes them in order
+    wait_record(service_settings.resolved_data_dir, running, lambda r: r["status"] == "running")
+    assert client.get(f"/v1/jobs/{done}").json()["status"] == "succeeded"
+    assert stranger.post(f"/v1/batches/{batch['id']}/cancel").status_code == 404
+    assert client.get(f"/v1/jobs/{queued}").json()["status"] == "queued"  # the stranger changed nothing
+
+    response = client.post(f"/v1/batches/{batch['id']}/cancel")
+    assert response.status_code == 202, response.text
+    view = response.json()
+    assert view["counts"]["succeeded"] == 1 and view["counts"]["queued"] == 0
+    assert [row["status"] for row in view["jobs"]][2] == "cancelled"  # a queued job is cancelled at once
+    final = _wait_batch(client, batch["id"])
+    assert [row["status"] for row in final["jobs"]] == ["succeeded", "cancelled", "cancelled"]
+    assert client.get(f"/v1/jobs/{running}").json()["cancel_requested"] is True
+    assert client.get(f"/v1/jobs/{done}/artifacts/report.json").status_code == 200  # results kept
+    again = client.post(f"/v1/batches/{batch['id']}/cancel")
+    assert again.status_code == 409 and again.json()["error"]["code"] == "batch_finished"
+    assert client.post("/v1/batches/not-a-batch/cancel").status_code == 404
+    # the worker goes on with other work once the cancelled batch is out of its way
+    after = client.post("/v1/jobs", json={"input_uri": str(folders[0]), "params": SMALL}).json()
+    assert wait_job(client, after["id"])["status"] == "succeeded"

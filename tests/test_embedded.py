@@ -100,6 +100,8 @@ def test_cli_submit_wait_status_and_fetch(served, tmp_path):
             "finished"] is False:
         assert time.monotonic() < deadline, "the batch never finished"
         time.sleep(0.2)
+    finished = runner.invoke(build_app(), ["cancel", "--batch", batch["id"], *base])
+    assert finished.exit_code == 2 and "nothing to cancel" in finished.output, finished.output
     removed = runner.invoke(build_app(), ["delete", "--batch", batch["id"], *base])
     assert removed.exit_code == 0 and f"batch {batch['id']} deleted" in removed.stdout, removed.output
     assert not any((data_dir / "jobs" / i).exists() for i in batch["job_ids"])

@@ -1,4 +1,5 @@
-"""``/v1/batches``: many inputs with shared params, followed as one (counts and a metrics table), deleted as one."""
+"""``/v1/batches``: many inputs with shared params, followed as one (counts and a metrics table), cancelled and
+deleted as one."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ from fastapi.responses import JSONResponse, Response
 
 from api_schemas.batches import Batch, BatchJobRow, BatchList, BatchSummary
 from api_schemas.jobs import JOB_STATUSES, TERMINAL_STATUSES, ErrorInfo, ErrorResponse
+from services.api import cancellation
 from services.api.auth import current_tenant
 from services.api.errors import ApiError, deletion_response
 from services.api.paging import cursor_offset, next_cursor
@@ -120,6 +122,28 @@ def get_batch(batch_id: str, tenant: str = Depends(current_tenant), state: ApiSt
     return batch_view(state, batch)
 
 
+@router.post("/{batch_id}/cancel", status_code=202, response_model=Batch,
+             responses={c: {"model": ErrorResponse} for c in (401, 404, 409)},
+             summary="Cancel every queued or running job of a batch")
+def cancel_batch(batch_id: str, tenant: str = Depends(current_tenant), state: ApiState = Depends(get_state)) -> Batch:
+    """Queued jobs are cancelled at once, running ones stop within a few frames, finished ones keep their
+    results; returns the batch as the cancellation left it. 409 when none of its jobs was queued or running."""
+    batch = state.store.get_batch(batch_id, tenant)
+    if batch is None:
+        raise ApiError(404, "not_found", f"no batch {batch_id!r}")
+    cancelled = 0
+    for job_id in batch.job_ids:
+        try:
+            cancellation.cancel(state, job_id)
+            cancelled += 1
+        except (cancellation.JobFinished, KeyError):  # finished, or deleted since the batch was read
+            continue
+    if cancelled == 0:
+        raise ApiError(409, "batch_finished", f"every job of batch {batch_id} has already finished; "
+                       "nothing to cancel")
+    return batch_view(state, batch)
+
+
 @router.delete("/{batch_id}", status_code=204, response_class=Response,
                responses={c: {"model": ErrorResponse} for c in (401, 404, 409)},
                summary="Delete a finished batch with all its jobs' records, uploads and artifacts")
@@ -130,4 +154,5 @@ def delete_batch(batch_id: str, tenant: str = Depends(current_tenant),
         raise ApiError(404, "not_found", f"no batch {batch_id!r}")
     return deletion_response(lambda: state.store.delete_batch(batch_id), not_found=f"no batch {batch_id!r}",
                              when_active=lambda exc: f"job {exc.job_id} of batch {batch_id} is {exc.status}; "
-                             "nothing was deleted: cancel its unfinished jobs or wait for them, then delete the batch")
+                             "nothing was deleted: cancel its unfinished jobs (POST "
+                             f"/v1/batches/{batch_id}/cancel) or wait for them, then delete the batch")

@@ -13,11 +13,12 @@ from starlette.concurrency import run_in_threadpool
 
 from api_schemas.jobs import Artifact, ErrorResponse, Job, JobList
 from services.api.auth import current_tenant
+from services.api import cancellation
 from services.api.errors import ApiError, deletion_response
 from services.api.paging import cursor_offset, next_cursor
 from services.api.state import ApiState, get_state
 from services.api.submission import Submission, create_job, submit_idempotently
-from services.store import JobRecord, utc_now
+from services.store import JobRecord
 
 router = APIRouter(prefix="/v1/jobs", tags=["jobs"])
 
@@ -99,29 +100,12 @@ def get_job(job_id: str, tenant: str = Depends(current_tenant), state: ApiState 
 def cancel_job(job_id: str, tenant: str = Depends(current_tenant), state: ApiState = Depends(get_state)) -> Job:
     """A queued job is cancelled at once; a running one stops at its next check (a few frames). 409 if finished."""
     _job_or_404(state, job_id, tenant)
-    was_queued = {"value": False}
-
-    def change(record: JobRecord) -> None:
-        if record.terminal:
-            raise ApiError(409, "job_finished", f"job {job_id} already {record.status}; nothing to cancel")
-        record.cancel_requested = True
-        if record.status == "queued":
-            was_queued["value"] = True
-            record.status = "cancelled"
-            record.finished_at = utc_now()
-            record.progress.stage = "cancelled"
-
     try:
-        record = state.store.update(job_id, change)
+        return cancellation.cancel(state, job_id).public()
+    except cancellation.JobFinished as exc:
+        raise ApiError(409, "job_finished", f"job {job_id} already {exc.status}; nothing to cancel") from None
     except KeyError:  # deleted since the lookup
         raise ApiError(404, "not_found", f"no job {job_id!r}") from None
-    state.store.request_cancel(job_id)
-    if was_queued["value"]:
-        try:  # belt and braces: the worker also skips a cancelled record
-            state.celery.control.revoke(job_id)
-        except Exception:
-            pass
-    return record.public()
 
 
 @router.delete("/{job_id}", status_code=204, response_class=Response,

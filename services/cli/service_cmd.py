@@ -221,14 +221,21 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
     @app.command("cancel")
     def cancel(
-        job_id: str = typer.Argument(..., help="job id"),
+        ids: list[str] = typer.Argument(..., help="ids of queued or running jobs (of batches with --batch)"),
+        batch: bool = typer.Option(False, "--batch", help="the ids are batches: cancel each one's unfinished jobs"),
         url: str = typer.Option(None, "--url", help=URL_HELP),
         token: str = typer.Option(None, "--token", help=TOKEN_HELP),
     ) -> None:
-        """Cancel a queued or running job."""
+        """Cancel queued or running jobs (a running job stops within a few frames)."""
         with _client(url, token) as client:
-            job = _call(client.cancel, job_id)
-        typer.echo(f"job {job['id']} {job['status']}{' (stopping)' if job['status'] == 'running' else ''}")
+            for object_id in ids:
+                if batch:
+                    view = _call(client.cancel_batch, object_id)
+                    counts = ", ".join(f"{n} {status}" for status, n in view["counts"].items() if n)
+                    typer.echo(f"batch {view['id']}: {counts}")
+                else:
+                    job = _call(client.cancel, object_id)
+                    typer.echo(f"job {job['id']} {job['status']}{' (stopping)' if job['status'] == 'running' else ''}")
 
     @app.command("delete")
     def delete(
