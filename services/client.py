@@ -6,6 +6,7 @@ as :class:`ServiceError` with the HTTP status, the error code and message.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
@@ -59,6 +60,21 @@ def zip_folder(folder: Path, archive: Path) -> Path:
     return archive
 
 
+def _poll(fetch: Callable[[], dict], finished: Callable[[dict], bool], on_update: Callable[[dict], None] | None,
+          poll_s: float, timeout_s: float | None, *, what: str) -> dict:
+    """Call ``fetch`` every ``poll_s`` seconds until ``finished`` says so; returns the last answer."""
+    deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    while True:
+        answer = fetch()
+        if on_update is not None:
+            on_update(answer)
+        if finished(answer):
+            return answer
+        if deadline is not None and time.monotonic() > deadline:
+            raise TimeoutError(f"{what} unfinished after {timeout_s:g} s")
+        time.sleep(poll_s)
+
+
 class ServiceClient:
     """Talks to one tgvo API (``url``), optionally with a bearer ``token``."""
 
@@ -98,16 +114,28 @@ class ServiceClient:
     def submit_file(self, path: Path, params: dict | None = None, *, idempotency_key: str | None = None,
                     on_bytes: Callable[[int], None] | None = None) -> dict:
         """Upload a log or archive (a folder is zipped to a temporary file first); returns the job."""
-        path = Path(path)
-        with tempfile.TemporaryDirectory(prefix="tgvo-upload-") as tmp:
-            if path.is_dir():
-                path = zip_folder(path, Path(tmp) / f"{path.name or 'sequence'}.zip")
+        return self._upload("/v1/jobs", [Path(path)], params, idempotency_key, on_bytes)
+
+    def submit_batch_files(self, paths: list[Path], params: dict | None = None, *,
+                           idempotency_key: str | None = None,
+                           on_bytes: Callable[[int], None] | None = None) -> dict:
+        """Upload several logs or archives (folders zipped first) as one batch; returns the batch."""
+        return self._upload("/v1/batches", [Path(p) for p in paths], params, idempotency_key, on_bytes)
+
+    def _upload(self, route: str, paths: list[Path], params: dict | None, idempotency_key: str | None,
+                on_bytes: Callable[[int], None] | None) -> dict:
+        """POST ``paths`` as multipart ``file`` parts with ``params``, streamed from disk."""
+        with tempfile.TemporaryDirectory(prefix="tgvo-upload-") as tmp, contextlib.ExitStack() as files_open:
+            parts = []
+            for index, path in enumerate(paths):
+                if path.is_dir():  # a folder of its own per input: two folders may share a name
+                    (Path(tmp) / str(index)).mkdir()
+                    path = zip_folder(path, Path(tmp) / str(index) / f"{path.name or 'sequence'}.zip")
+                fh = files_open.enter_context(open(path, "rb"))
+                parts.append(("file", (path.name, _ProgressReader(fh, on_bytes), "application/octet-stream")))
             headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
-            with open(path, "rb") as fh:
-                files = {"file": (path.name, _ProgressReader(fh, on_bytes), "application/octet-stream")}
-                data = {"params": json.dumps(params or {})}
-                response = self.http.post("/v1/jobs", files=files, data=data, headers=headers,
-                                          timeout=httpx.Timeout(None, connect=10.0))
+            response = self.http.post(route, files=parts, data={"params": json.dumps(params or {})},
+                                      headers=headers, timeout=httpx.Timeout(None, connect=10.0))
         return self._check(response).json()
 
     def submit_uri(self, uri: str, params: dict | None = None, *, idempotency_key: str | None = None) -> dict:
@@ -116,9 +144,12 @@ class ServiceClient:
         response = self.http.post("/v1/jobs", json={"input_uri": uri, "params": params or {}}, headers=headers)
         return self._check(response).json()
 
-    def submit_batch_uris(self, uris: list[str], params: dict | None = None) -> dict:
+    def submit_batch_uris(self, uris: list[str], params: dict | None = None, *,
+                          idempotency_key: str | None = None) -> dict:
         """A batch of inputs on shared storage; returns the batch."""
-        return self._check(self.http.post("/v1/batches", json={"input_uris": uris, "params": params or {}})).json()
+        headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
+        response = self.http.post("/v1/batches", json={"input_uris": uris, "params": params or {}}, headers=headers)
+        return self._check(response).json()
 
     def job(self, job_id: str) -> dict:
         """The job's current record."""
@@ -152,16 +183,14 @@ class ServiceClient:
     def wait(self, job_id: str, *, on_update: Callable[[dict], None] | None = None, poll_s: float = 0.5,
              timeout_s: float | None = None) -> dict:
         """Poll until the job is succeeded, failed or cancelled; returns the final record."""
-        deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        while True:
-            job = self.job(job_id)
-            if on_update is not None:
-                on_update(job)
-            if job["status"] in TERMINAL_STATUSES:
-                return job
-            if deadline is not None and time.monotonic() > deadline:
-                raise TimeoutError(f"job {job_id} still {job['status']} after {timeout_s:g} s")
-            time.sleep(poll_s)
+        return _poll(lambda: self.job(job_id), lambda job: job["status"] in TERMINAL_STATUSES,
+                     on_update, poll_s, timeout_s, what=f"job {job_id}")
+
+    def wait_batch(self, batch_id: str, *, on_update: Callable[[dict], None] | None = None, poll_s: float = 1.0,
+                   timeout_s: float | None = None) -> dict:
+        """Poll until every job of the batch has finished; returns the final batch."""
+        return _poll(lambda: self.batch(batch_id), lambda batch: batch["finished"], on_update, poll_s, timeout_s,
+                     what=f"batch {batch_id}")
 
     def download(self, job_id: str, name: str, target: Path) -> Path:
         """Stream one artifact to ``target`` (written to a temporary sibling, then renamed)."""

@@ -90,16 +90,28 @@ def test_cli_submit_wait_status_and_fetch(served, tmp_path):
     gone = runner.invoke(build_app(), ["status", job_id, *base])
     assert gone.exit_code == 2 and "404" in gone.output
     assert not (data_dir / "jobs" / job_id).exists()
-    # a batch goes whole with --batch, once its jobs have finished
-    archives = [sequence_zip(tmp_path, frames=4, seed=n) for n in (1, 2)]
-    batch = httpx.post(url + "/v1/batches", headers={"Authorization": f"Bearer {token}"},
-                       files=[("file", (a.name, a.read_bytes(), "application/zip")) for a in archives],
-                       data={"params": '{"outputs": {"mcap": false, "html": false, "plots": false}}'}).json()
-    deadline = time.monotonic() + 60
-    while httpx.get(f"{url}/v1/batches/{batch['id']}", headers={"Authorization": f"Bearer {token}"}).json()[
-            "finished"] is False:
-        assert time.monotonic() < deadline, "the batch never finished"
-        time.sleep(0.2)
+    # a batch: submitted (an archive and a folder), followed, tabulated, fetched, then deleted whole
+    archive = sequence_zip(tmp_path, frames=4, seed=1)
+    folder = folder_sequence(tmp_path / "batch-folder", frames=4, seed=2)
+    small = '{"outputs": {"mcap": false, "html": false, "plots": false}}'
+    refused = runner.invoke(build_app(), ["submit", str(archive), str(folder), *base])
+    assert refused.exit_code == 2 and "--batch" in refused.output
+    submitted = runner.invoke(build_app(), ["submit", str(archive), str(folder), "--batch", "--wait",
+                                            "--params", small, *base])
+    assert submitted.exit_code == 0, submitted.output
+    batch_id = submitted.stdout.split()[1].rstrip(":")
+    batch = json.loads(runner.invoke(build_app(), ["status", "--batch", "--json", batch_id, *base]).stdout)
+    assert batch["counts"]["succeeded"] == 2 and len(batch["job_ids"]) == 2
+    table = runner.invoke(build_app(), ["status", "--batch", batch_id, *base])
+    assert table.exit_code == 0 and "2 jobs (2 succeeded)" in table.stdout
+    for row in batch["jobs"]:  # one table line per job, with its frames and its error against ground truth
+        line = next(line for line in table.stdout.splitlines() if line.startswith(row["job_id"]))
+        assert line.split()[1:4] == [row["input"], "succeeded", "4"] and f"{row['ate_rmse_m']:.3f}" in line
+    fetched = runner.invoke(build_app(), ["fetch", "--batch", batch_id, "--out", str(tmp_path / "batch"), *base])
+    assert fetched.exit_code == 0, fetched.output
+    for job_id in batch["job_ids"]:
+        report = json.loads((tmp_path / "batch" / job_id / "report.json").read_text())
+        assert report["summary"]["frames"] == 4
     finished = runner.invoke(build_app(), ["cancel", "--batch", batch["id"], *base])
     assert finished.exit_code == 2 and "nothing to cancel" in finished.output, finished.output
     removed = runner.invoke(build_app(), ["delete", "--batch", batch["id"], *base])

@@ -1,5 +1,6 @@
 """The service from the command line: ``tgvo serve``, the client (``submit``, ``status``, ``fetch``,
-``cancel``), ``tgvo token create``, ``tgvo demo`` and ``tgvo bench service``.
+``cancel``, ``delete``; each with ``--batch`` for batches), ``tgvo token create``, ``tgvo demo`` and
+``tgvo bench service``.
 
 Client commands talk HTTP to ``--url`` (default ``$TGVO_URL`` or http://127.0.0.1:8000) with ``--token``
 (default ``$TGVO_TOKEN``). Exit codes: 0 done, 1 the job failed or was cancelled, 2 the request was refused
@@ -98,6 +99,47 @@ def _print_outcome(job: dict) -> None:
         typer.echo(f"job {job['id']} {job['status']}")
 
 
+def _upload_bar(sources: list[Path]) -> Any:
+    """A byte bar for uploading ``sources`` (off when a folder is among them: its zip size is not known yet)."""
+    from tqdm import tqdm
+
+    sizes = [source.stat().st_size if source.is_file() else None for source in sources]
+    known = None not in sizes
+    return tqdm(total=sum(sizes) if known else None, unit="B", unit_scale=True, desc="     upload",
+                dynamic_ncols=True, disable=not known)
+
+
+def _submit_batch(client: Any, paths: list[str], body: dict, *, uri: bool, wait: bool,
+                  idempotency_key: str | None) -> None:
+    """Submit ``paths`` as one batch; with ``wait``, follow it to the end, print its table and exit 1 unless
+    every job succeeded."""
+    from tqdm import tqdm
+
+    from api_schemas.jobs import TERMINAL_STATUSES
+    from services.cli.batch_table import format_batch
+
+    if uri:
+        view = _call(client.submit_batch_uris, paths, body, idempotency_key=idempotency_key)
+    else:
+        sources = [Path(path) for path in paths]
+        with _upload_bar(sources) as bar:
+            view = _call(client.submit_batch_files, sources, body, idempotency_key=idempotency_key,
+                         on_bytes=bar.update)
+    typer.echo(f"batch {view['id']}: {len(view['job_ids'])} jobs submitted")
+    if not wait:
+        return
+    with tqdm(total=len(view["job_ids"]), desc="       jobs", unit="job", dynamic_ncols=True) as bar:
+
+        def follow(batch: dict) -> None:
+            bar.update(sum(batch["counts"][status] for status in TERMINAL_STATUSES) - bar.n)
+            bar.set_postfix_str(", ".join(f"{n} {status}" for status, n in batch["counts"].items() if n))
+
+        view = _call(client.wait_batch, view["id"], on_update=follow)
+    typer.echo(format_batch(view))
+    if view["counts"]["succeeded"] != len(view["job_ids"]):
+        raise typer.Exit(1)
+
+
 def register(app: typer.Typer, bench: typer.Typer) -> None:
     """Add the service commands and ``tgvo bench service``."""
 
@@ -134,38 +176,45 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
     @app.command("submit")
     def submit(
-        path: str = typer.Argument(..., help="an .mcap log, an archive (.zip/.tar/.tar.gz) or a sequence folder "
-                                             "(zipped for upload); with --uri, a path on the service's storage"),
+        paths: list[str] = typer.Argument(..., help="an .mcap log, an archive (.zip/.tar/.tar.gz) or a sequence "
+                                                    "folder (zipped for upload); with --uri, a path on the service's "
+                                                    "storage; several with --batch"),
         params: str = typer.Option(None, "--params", help="job parameters: a JSON file or a JSON string"),
         estimator: str = typer.Option(None, "--estimator", help="classical, learned or both (overrides --params)"),
         uri: bool = typer.Option(False, "--uri", help="do not upload: PATH is on the service's shared storage"),
-        wait: bool = typer.Option(False, "--wait", help="follow the job with progress bars until it ends"),
+        batch: bool = typer.Option(False, "--batch", help="submit the PATHs as one batch: one job each, the same "
+                                                          "params"),
+        wait: bool = typer.Option(False, "--wait", help="follow the job (the batch) with progress bars until it ends"),
         idempotency_key: str = typer.Option(None, "--idempotency-key", help="makes a retried submit safe"),
         url: str = typer.Option(None, "--url", help=URL_HELP),
         token: str = typer.Option(None, "--token", help=TOKEN_HELP),
     ) -> None:
-        """Submit a job; prints its id (and, with --wait, the result)."""
+        """Submit a job (a batch with --batch); prints its id (and, with --wait, the result)."""
         from tqdm import tqdm
 
         from model.errors import InputError
         from services.cli.run_cmd import load_params
 
+        if len(paths) > 1 and not batch:
+            _fail(f"error: {len(paths)} inputs given: add --batch to submit them as one batch", 2)
         try:
             job_params = load_params(params, {"estimator": estimator})
         except InputError as exc:
             _fail(f"error: {exc}", 2)
         body = job_params.model_dump(mode="json", exclude_defaults=True)
+        sources = [Path(path) for path in paths]
+        missing = [str(source) for source in sources if not uri and not source.exists()]
+        if missing:
+            _fail(f"error: {', '.join(missing)} {'does' if len(missing) == 1 else 'do'} not exist", 2)
         with _client(url, token) as client:
+            if batch:
+                _submit_batch(client, paths, body, uri=uri, wait=wait, idempotency_key=idempotency_key)
+                return
             if uri:
-                job = _call(client.submit_uri, path, body, idempotency_key=idempotency_key)
+                job = _call(client.submit_uri, paths[0], body, idempotency_key=idempotency_key)
             else:
-                source = Path(path)
-                if not source.exists():
-                    _fail(f"error: {path} does not exist", 2)
-                size = source.stat().st_size if source.is_file() else None
-                with tqdm(total=size, unit="B", unit_scale=True, desc="     upload", dynamic_ncols=True,
-                          disable=size is None) as bar:
-                    job = _call(client.submit_file, source, body, idempotency_key=idempotency_key,
+                with _upload_bar(sources) as bar:
+                    job = _call(client.submit_file, sources[0], body, idempotency_key=idempotency_key,
                                 on_bytes=bar.update)
             typer.echo(f"job {job['id']} {job['status']}")
             if not wait:
@@ -181,14 +230,20 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
     @app.command("status")
     def status(
-        job_id: str = typer.Argument(..., help="job id"),
-        as_json: bool = typer.Option(False, "--json", help="print the whole job record as JSON"),
+        job_id: str = typer.Argument(..., help="job id (batch id with --batch)"),
+        batch: bool = typer.Option(False, "--batch", help="the id is a batch: show its jobs as a table"),
+        as_json: bool = typer.Option(False, "--json", help="print the whole job (batch) record as JSON"),
         url: str = typer.Option(None, "--url", help=URL_HELP),
         token: str = typer.Option(None, "--token", help=TOKEN_HELP),
     ) -> None:
-        """Show a job's status and progress (and its result once finished)."""
+        """Show a job's status and progress (and its result once finished), or a batch's table."""
+        from services.cli.batch_table import format_batch
+
         with _client(url, token) as client:
-            job = _call(client.job, job_id)
+            job = _call(client.batch if batch else client.job, job_id)
+        if batch:
+            typer.echo(json.dumps(job, indent=2) if as_json else format_batch(job))
+            return
         if as_json:
             typer.echo(json.dumps(job, indent=2))
             return
@@ -202,22 +257,34 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
 
     @app.command("fetch")
     def fetch(
-        job_id: str = typer.Argument(..., help="job id"),
+        job_id: str = typer.Argument(..., help="job id (batch id with --batch)"),
+        batch: bool = typer.Option(False, "--batch", help="the id is a batch: fetch each succeeded job's "
+                                                          "artifacts into OUT/<job id>/"),
         out: Path = typer.Option(None, "--out", help="folder for the artifacts (default ./tgvo-<id>)"),
         url: str = typer.Option(None, "--url", help=URL_HELP),
         token: str = typer.Option(None, "--token", help=TOKEN_HELP),
     ) -> None:
-        """Download every artifact of a finished job."""
+        """Download every artifact of a finished job (of a batch's succeeded jobs)."""
         from tqdm import tqdm
 
         out_dir = out or Path(f"tgvo-{job_id[:12]}")
         with _client(url, token) as client:
-            job = _call(client.job, job_id)
-            if job["status"] != "succeeded":
-                _fail(f"job {job_id} is {job['status']}: no artifacts to fetch", 1)
-            for artifact in tqdm(job["artifacts"], desc="   download", unit="file", dynamic_ncols=True):
-                _call(client.download, job_id, artifact["name"], out_dir / artifact["name"])
-        typer.echo(f"{len(job['artifacts'])} artifacts in {out_dir}")
+            if batch:
+                view = _call(client.batch, job_id)
+                done = [row["job_id"] for row in view["jobs"] if row["status"] == "succeeded"]
+                if not done:
+                    _fail(f"batch {job_id} has no succeeded job: no artifacts to fetch ({view['counts']})", 1)
+                jobs = [_call(client.job, done_id) for done_id in done]
+            else:
+                jobs = [_call(client.job, job_id)]
+                if jobs[0]["status"] != "succeeded":
+                    _fail(f"job {job_id} is {jobs[0]['status']}: no artifacts to fetch", 1)
+            files = [(job["id"], artifact["name"]) for job in jobs for artifact in job["artifacts"]]
+            for owner, name in tqdm(files, desc="   download", unit="file", dynamic_ncols=True):
+                _call(client.download, owner, name, (out_dir / owner if batch else out_dir) / name)
+        skipped = len(view["jobs"]) - len(jobs) if batch else 0
+        typer.echo(f"{len(files)} artifacts of {len(jobs)} job(s) in {out_dir}"
+                   + (f"; {skipped} job(s) of the batch did not succeed and were skipped" if skipped else ""))
 
     @app.command("cancel")
     def cancel(
