@@ -159,6 +159,12 @@ class ServiceClient:
         """The batch with counts and rows."""
         return self._check(self.http.get(f"/v1/batches/{batch_id}")).json()
 
+    def jobs(self, *, status: str | None = None, batch_id: str | None = None, limit: int = 50,
+             cursor: str | None = None) -> dict:
+        """One page of this tenant's jobs, newest first (``items``, ``total``, ``next_cursor``)."""
+        query = {"status": status, "batch_id": batch_id, "limit": limit, "cursor": cursor}
+        return self._check(self.http.get("/v1/jobs", params={k: v for k, v in query.items() if v is not None})).json()
+
     def batches(self, *, limit: int = 20, cursor: str | None = None) -> dict:
         """One page of this tenant's batches, newest first (``items``, ``total``, ``next_cursor``)."""
         query = {"limit": limit, **({"cursor": cursor} if cursor is not None else {})}

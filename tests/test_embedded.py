@@ -112,6 +112,14 @@ def test_cli_submit_wait_status_and_fetch(served, tmp_path):
     for job_id in batch["job_ids"]:
         report = json.loads((tmp_path / "batch" / job_id / "report.json").read_text())
         assert report["summary"]["frames"] == 4
+    listed = runner.invoke(build_app(), ["list", "--batch-id", batch_id, *base])
+    assert listed.exit_code == 0 and listed.stdout.splitlines()[-1] == "2 of 2 jobs", listed.output
+    assert {line.split()[0] for line in listed.stdout.splitlines()[1:-1]} == set(batch["job_ids"])
+    assert runner.invoke(build_app(), ["list", "--status", "failed", *base]).stdout.strip().endswith("0 of 0 jobs")
+    paged = runner.invoke(build_app(), ["list", "--batches", "--limit", "1", *base])
+    assert paged.stdout.splitlines()[1].startswith(batch_id) and paged.stdout.splitlines()[-1] == "1 of 1 batches"
+    assert runner.invoke(build_app(), ["list", "--batches", "--status", "failed", *base]).exit_code == 2
+    assert runner.invoke(build_app(), ["list", "--status", "bogus", *base]).exit_code == 2
     finished = runner.invoke(build_app(), ["cancel", "--batch", batch["id"], *base])
     assert finished.exit_code == 2 and "nothing to cancel" in finished.output, finished.output
     removed = runner.invoke(build_app(), ["delete", "--batch", batch["id"], *base])

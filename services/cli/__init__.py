@@ -12,7 +12,8 @@ import importlib
 import typer
 
 COMMAND_MODULES = [
-    "services.cli.service_cmd",  # serve, submit, status, fetch, cancel, delete, token, demo; bench service
+    "services.cli.service_cmd",  # serve, token, demo; bench service
+    "services.cli.client_cmd",  # submit, status, list, fetch, cancel, delete
     "services.cli.run_cmd",  # run
     "services.cli.eval_cmd",  # eval
     "services.cli.synth_cmd",  # synth; bench synth

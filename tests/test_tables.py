@@ -1,12 +1,12 @@
-"""The terminal table of a batch (``tgvo status --batch``), built from the API's own Batch schema."""
+"""The terminal tables of ``tgvo status --batch`` and ``tgvo list``, built from the API's own schemas."""
 
 from __future__ import annotations
 
 from datetime import datetime, timezone
 
-from api_schemas.batches import Batch, BatchJobRow
+from api_schemas.batches import Batch, BatchJobRow, BatchList, BatchSummary
 from api_schemas.jobs import ErrorInfo, JobParams
-from services.cli.batch_table import format_batch
+from services.cli.tables import format_batch, format_batches
 
 
 def test_rows_align_absent_numbers_show_a_dash_and_failures_are_explained():
@@ -26,3 +26,15 @@ def test_rows_align_absent_numbers_show_a_dash_and_failures_are_explained():
     assert header.index("status") == done.index("succeeded") == failed.index("failed")  # columns line up
     assert header.index("t_err %") == done.index("1.23")
     assert lines[4:] == ["failures:", f"  {'b' * 32}: the input has 1 stereo pair, 2 are needed (too_few_frames)"]
+
+
+def test_a_batch_listing_page_says_where_the_next_page_starts():
+    counts = {"queued": 1, "running": 1, "succeeded": 0, "failed": 0, "cancelled": 0}
+    page = BatchList(items=[BatchSummary(id="d" * 32, created_at=datetime(2026, 12, 24, 9, 30, tzinfo=timezone.utc),
+                                         jobs=2, counts=counts, finished=False)], total=3, next_cursor="1")
+    header, row, footer = format_batches(page.model_dump(mode="json")).splitlines()
+    assert header.split()[:2] == ["batch", "created"]
+    assert row.split() == ["d" * 32, "2026-12-24", "09:30:00", "2", "no", "1", "queued,", "1", "running"]
+    assert footer == "1 of 3 batches; next page: --cursor 1"
+    last = format_batches(BatchList(items=[], total=0).model_dump(mode="json")).splitlines()
+    assert last[-1] == "0 of 0 batches"
