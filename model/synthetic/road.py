@@ -254,7 +254,6 @@ def generate_terrain(rng: np.random.Generator, road: Road, max_grade: float = 0.
     route's extent, so the route climbs and descends smoothly.
     """
     _, xs, zs, _ = road.sample(5.0)
-    extent = max(float(np.max(np.hypot(xs, zs))), 50.0)
     tilt = rng.uniform(-0.5, 0.5, size=2) * max_grade
     eig = rng.uniform(-1.0, 1.0, size=2)
     angle = rng.uniform(0, np.pi)

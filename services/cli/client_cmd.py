@@ -151,8 +151,6 @@ def register(app: typer.Typer, bench: typer.Typer) -> None:
         token: str = typer.Option(None, "--token", help=TOKEN_HELP),
     ) -> None:
         """Submit a job (a batch with --batch); prints its id (and, with --wait, the result)."""
-        from tqdm import tqdm
-
         from model.errors import InputError
         from services.cli.run_cmd import load_params
 
