@@ -75,6 +75,16 @@ def _poll(fetch: Callable[[], dict], finished: Callable[[dict], bool], on_update
         time.sleep(poll_s)
 
 
+def _idempotency_headers(key: str | None) -> dict[str, str]:
+    """The ``Idempotency-Key`` header that makes a retried submit safe (none without a key)."""
+    return {"Idempotency-Key": key} if key else {}
+
+
+def _query(**params: object) -> dict[str, object]:
+    """Query parameters with the unset (None) ones left out."""
+    return {name: value for name, value in params.items() if value is not None}
+
+
 class ServiceClient:
     """Talks to one tgvo API (``url``), optionally with a bearer ``token``."""
 
@@ -133,22 +143,22 @@ class ServiceClient:
                     path = zip_folder(path, Path(tmp) / str(index) / f"{path.name or 'sequence'}.zip")
                 fh = files_open.enter_context(open(path, "rb"))
                 parts.append(("file", (path.name, _ProgressReader(fh, on_bytes), "application/octet-stream")))
-            headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
             response = self.http.post(route, files=parts, data={"params": json.dumps(params or {})},
-                                      headers=headers, timeout=httpx.Timeout(None, connect=10.0))
+                                      headers=_idempotency_headers(idempotency_key),
+                                      timeout=httpx.Timeout(None, connect=10.0))
         return self._check(response).json()
 
     def submit_uri(self, uri: str, params: dict | None = None, *, idempotency_key: str | None = None) -> dict:
         """Submit data already on the service's shared storage; returns the job."""
-        headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
-        response = self.http.post("/v1/jobs", json={"input_uri": uri, "params": params or {}}, headers=headers)
+        response = self.http.post("/v1/jobs", json={"input_uri": uri, "params": params or {}},
+                                  headers=_idempotency_headers(idempotency_key))
         return self._check(response).json()
 
     def submit_batch_uris(self, uris: list[str], params: dict | None = None, *,
                           idempotency_key: str | None = None) -> dict:
         """A batch of inputs on shared storage; returns the batch."""
-        headers = {"Idempotency-Key": idempotency_key} if idempotency_key else {}
-        response = self.http.post("/v1/batches", json={"input_uris": uris, "params": params or {}}, headers=headers)
+        response = self.http.post("/v1/batches", json={"input_uris": uris, "params": params or {}},
+                                  headers=_idempotency_headers(idempotency_key))
         return self._check(response).json()
 
     def job(self, job_id: str) -> dict:
@@ -162,13 +172,12 @@ class ServiceClient:
     def jobs(self, *, status: str | None = None, batch_id: str | None = None, limit: int = 50,
              cursor: str | None = None) -> dict:
         """One page of this tenant's jobs, newest first (``items``, ``total``, ``next_cursor``)."""
-        query = {"status": status, "batch_id": batch_id, "limit": limit, "cursor": cursor}
-        return self._check(self.http.get("/v1/jobs", params={k: v for k, v in query.items() if v is not None})).json()
+        query = _query(status=status, batch_id=batch_id, limit=limit, cursor=cursor)
+        return self._check(self.http.get("/v1/jobs", params=query)).json()
 
     def batches(self, *, limit: int = 20, cursor: str | None = None) -> dict:
         """One page of this tenant's batches, newest first (``items``, ``total``, ``next_cursor``)."""
-        query = {"limit": limit, **({"cursor": cursor} if cursor is not None else {})}
-        return self._check(self.http.get("/v1/batches", params=query)).json()
+        return self._check(self.http.get("/v1/batches", params=_query(limit=limit, cursor=cursor))).json()
 
     def cancel(self, job_id: str) -> dict:
         """Cancel a queued or running job."""

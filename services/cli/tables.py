@@ -49,7 +49,7 @@ def format_jobs(listing: dict) -> str:
         progress = job.get("progress") or {}
         done, total = progress.get("done"), progress.get("total")
         step = f"{progress.get('stage') or '-'} {done}/{total}" if total else (progress.get("stage") or "-")
-        rows.append([job["id"], job["created_at"][:19].replace("T", " "), job["status"], step,
+        rows.append([job["id"], _utc_seconds(job["created_at"]), job["status"], step,
                      job["input"]["name"], job.get("batch_id") or "-"])
     return "\n".join([*aligned(rows), _page_line(listing, "jobs")])
 
@@ -58,9 +58,14 @@ def format_batches(listing: dict) -> str:
     """A page of ``GET /v1/batches``: one row per batch (id, created, jobs, counts per status)."""
     rows = [["batch", "created (UTC)", "jobs", "finished", "counts"]]
     for batch in listing["items"]:
-        rows.append([batch["id"], batch["created_at"][:19].replace("T", " "), str(batch["jobs"]),
+        rows.append([batch["id"], _utc_seconds(batch["created_at"]), str(batch["jobs"]),
                      "yes" if batch["finished"] else "no", counts_text(batch["counts"])])
     return "\n".join([*aligned(rows), _page_line(listing, "batches")])
+
+
+def _utc_seconds(timestamp: str) -> str:
+    """An ISO-8601 UTC time from the API (``2026-12-24T09:30:00.123+00:00``) as ``2026-12-24 09:30:00``."""
+    return timestamp[:19].replace("T", " ")
 
 
 def _page_line(listing: dict, what: str) -> str:
